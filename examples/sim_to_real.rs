@@ -13,12 +13,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use docir::deploy::{
-    quantile, Controller, EpisodeReport, LearnedMasks, Perception, Rig, SimScene, StepRecord,
-    TrueMasks,
+    quantile, Controller, EpisodeReport, LearnedMasks, Perception, Rig, Scene, SimScene,
+    StepRecord, TrueMasks,
 };
 use docir::mask::{Disentangler, Grouping, MaskOptions, UnknownIdPolicy};
 use docir::robot::sim::{SimRobot, SimRobotConfig};
-use docir::robot::{LimitStrategy, SafeArm, SafetyEnvelope};
+use docir::robot::{Arm, Camera, Clock, Gripper, LimitStrategy, SafeArm, SafetyEnvelope};
 use docir::sim::config::DomainRandomisation;
 use docir::sim::{EnvConfig, SimEnv, TargetMode, TaskKind};
 
@@ -49,7 +49,7 @@ struct Args {
     /// Episodes to draw as strips.
     #[arg(long, default_value_t = 3)]
     strips: usize,
-    /// `sim` (default) or `franka` (real hardware; needs the `hardware` build).
+    /// `sim` (default) or `franka` (real hardware; build with `--features hardware`).
     #[arg(long, default_value = "sim")]
     robot: String,
     /// Franka FCI address (hardware).
@@ -67,6 +67,9 @@ struct Args {
     /// Hardware: connect, read state, check envelope and frames, move nothing.
     #[arg(long)]
     dry_run: bool,
+    /// Hardware: run without a real-time kernel (libfranka refuses otherwise; tests only).
+    #[arg(long)]
+    ignore_realtime: bool,
     /// Hardware: do not ask for confirmation before the first motion.
     #[arg(long)]
     yes: bool,
@@ -97,23 +100,7 @@ fn main() -> Result<()> {
     let args = Args::parse();
     // Ctrl-C ends the current step's wait: the loop holds the arm and stops cleanly.
     ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::Relaxed))?;
-    if args.robot != "sim" {
-        bail!(
-            "--robot {}: this build drives the simulated robot only; the hardware path \
-             (Franka + Robotiq + V4L cameras) is not wired into sim_to_real yet \
-             (the drivers are in docir-robot behind its franka/robotiq/v4l features)",
-            args.robot
-        );
-    }
-    let _ = (
-        &args.arm_ip,
-        &args.gripper,
-        &args.camera_base,
-        &args.camera_wrist,
-    );
-    let _ = (args.dry_run, args.yes, &args.target);
     let device = docir::policy::device(&args.device)?;
-
     let ckpt = docir::policy::checkpoint::load_config(&args.policy)
         .with_context(|| format!("loading the policy config in {}", args.policy.display()))?;
     let scene_cfg = match &args.scene {
@@ -130,18 +117,25 @@ fn main() -> Result<()> {
             ..ckpt.env.clone()
         },
     };
+    match args.robot.as_str() {
+        "sim" => run_sim(&args, scene_cfg, &device),
+        "franka" => run_hardware(&args, scene_cfg, &device),
+        other => bail!("--robot {other}: expected `sim` or `franka`"),
+    }
+}
+
+fn interrupted() -> bool {
+    INTERRUPTED.load(Ordering::Relaxed)
+}
+
+fn run_sim(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> Result<()> {
     let max_steps = scene_cfg.episode_steps() as usize;
-    let mut controller = Controller::load(&args.policy, &device)?;
+    let mut controller = Controller::load(&args.policy, device)?;
     let mut learned = if args.true_masks {
         None
     } else {
-        Some(
-            LearnedMasks::load(&args.segmenter, &device).with_context(|| {
-                format!("loading the segmenter in {}", args.segmenter.display())
-            })?,
-        )
+        Some(load_segmenter(args, device)?)
     };
-
     let robot = SimRobot::new(
         SimEnv::new(real_world(scene_cfg))?,
         SimRobotConfig {
@@ -161,57 +155,100 @@ fn main() -> Result<()> {
         base: robot.base_camera(),
         wrist: robot.wrist_camera(),
         max_step_m: robot.max_step_m(),
+        period: None,
     };
     let mut scene = SimScene::new(robot.clone());
     let mut truth = TrueMasks::new(robot.clone());
-    std::fs::create_dir_all(&args.out)?;
-
-    let interrupted = || INTERRUPTED.load(Ordering::Relaxed);
-    let mut run = |name: &str, perception: &mut dyn Perception| -> Result<Vec<EpisodeReport>> {
-        let mut reports = Vec::new();
-        for e in 0..args.episodes {
-            let seed = args.seed.wrapping_mul(1_000_003).wrapping_add(e as u64);
-            let record = e < args.strips;
-            let r = rig.episode(
-                &mut scene,
-                perception,
-                &mut controller,
-                seed,
-                max_steps,
-                record,
-                &interrupted,
-            )?;
-            println!(
-                "[{name}] episode {e:>2} seed {seed}: target {:<14} {} after {} steps{}",
-                r.target,
-                if r.success { "SUCCESS" } else { "failed " },
-                r.steps,
-                r.fault
-                    .as_deref()
-                    .map(|f| format!(" ({f})"))
-                    .unwrap_or_default()
-            );
-            if record {
-                let path = args.out.join(format!("{name}-episode{e}.png"));
-                write_strip(&path, &r.records)?;
-            }
-            reports.push(r);
-            if interrupted() {
-                break;
-            }
-        }
-        Ok(reports)
-    };
-
     let learned_reports = match learned.as_mut() {
-        Some(l) => Some(run("learned", l)?),
+        Some(l) => Some(run_episodes(
+            &mut rig,
+            "learned",
+            &mut scene,
+            l,
+            &mut controller,
+            args,
+            max_steps,
+            None,
+        )?),
         None => None,
     };
-    let true_reports = run("true", &mut truth)?;
+    let true_reports = run_episodes(
+        &mut rig,
+        "true",
+        &mut scene,
+        &mut truth,
+        &mut controller,
+        args,
+        max_steps,
+        None,
+    )?;
+    summarise(learned_reports.as_deref(), Some(&true_reports), args);
+    Ok(())
+}
 
+fn load_segmenter(args: &Args, device: &candle_core::Device) -> Result<LearnedMasks> {
+    LearnedMasks::load(&args.segmenter, device)
+        .with_context(|| format!("loading the segmenter in {}", args.segmenter.display()))
+}
+
+/// Runs `args.episodes` episodes, printing each and drawing the first `args.strips`. With
+/// `home`, the arm is brought back there (gripper open) before each episode.
+#[allow(clippy::too_many_arguments)]
+fn run_episodes<A: Arm, C: Clock, G: Gripper, B: Camera, W: Camera>(
+    rig: &mut Rig<A, C, G, B, W>,
+    name: &str,
+    scene: &mut dyn Scene,
+    perception: &mut dyn Perception,
+    controller: &mut Controller,
+    args: &Args,
+    max_steps: usize,
+    home: Option<[f32; 3]>,
+) -> Result<Vec<EpisodeReport>> {
+    std::fs::create_dir_all(&args.out)?;
+    let mut reports = Vec::new();
+    for e in 0..args.episodes {
+        if let Some(home) = home {
+            rig.go_home(home, 0.01, 400, &interrupted)
+                .context("returning to the start pose")?;
+        }
+        let seed = args.seed.wrapping_mul(1_000_003).wrapping_add(e as u64);
+        let record = e < args.strips;
+        let r = rig.episode(
+            scene,
+            perception,
+            controller,
+            seed,
+            max_steps,
+            record,
+            &interrupted,
+        )?;
+        println!(
+            "[{name}] episode {e:>2} seed {seed}: target {:<14} {} after {} steps{}",
+            r.target,
+            if r.success { "SUCCESS" } else { "failed " },
+            r.steps,
+            r.fault
+                .as_deref()
+                .map(|f| format!(" ({f})"))
+                .unwrap_or_default()
+        );
+        if record {
+            let path = args.out.join(format!("{name}-episode{e}.png"));
+            write_strip(&path, &r.records)?;
+        }
+        reports.push(r);
+        if interrupted() {
+            break;
+        }
+    }
+    Ok(reports)
+}
+
+/// Prints the success rates and per-stage latencies; the last line is the JSON summary.
+fn summarise(learned: Option<&[EpisodeReport]>, truth: Option<&[EpisodeReport]>, args: &Args) {
     let rate =
         |r: &[EpisodeReport]| r.iter().filter(|e| e.success).count() as f64 / r.len().max(1) as f64;
-    let timed = learned_reports.as_deref().unwrap_or(&true_reports);
+    let timed = learned.or(truth).unwrap_or(&[]);
     let stage = |f: fn(&docir::deploy::StepTiming) -> f64| -> Vec<f64> {
         timed.iter().flat_map(|e| e.timings.iter().map(f)).collect()
     };
@@ -231,23 +268,193 @@ fn main() -> Result<()> {
             quantile(v, 0.99)
         );
     }
-    let learned_rate = learned_reports.as_deref().map(rate);
-    let true_rate = rate(&true_reports);
+    let learned_rate = learned.map(rate);
+    let true_rate = truth.map(rate);
     if let Some(l) = learned_rate {
         println!("success with learned masks: {l:.2}");
     }
-    println!("success with true masks:    {true_rate:.2}");
+    if let Some(t) = true_rate {
+        println!("success with true masks:    {t:.2}");
+    }
+    let json = |v: Option<f64>| v.map_or("null".to_string(), |v| v.to_string());
     let step = &stages[5].1;
     println!(
-        "{{\"success_learned_masks\": {}, \"success_true_masks\": {true_rate}, \"step_ms_p50\": {:.3}, \"step_ms_p99\": {:.3}, \"segment_ms_p50\": {:.3}, \"segment_ms_p99\": {:.3}, \"episodes\": {}, \"seed\": {}}}",
-        learned_rate.map_or("null".to_string(), |v| v.to_string()),
+        "{{\"success_learned_masks\": {}, \"success_true_masks\": {}, \"step_ms_p50\": {:.3}, \"step_ms_p99\": {:.3}, \"segment_ms_p50\": {:.3}, \"segment_ms_p99\": {:.3}, \"episodes\": {}, \"seed\": {}, \"robot\": \"{}\"}}",
+        json(learned_rate),
+        json(true_rate),
         quantile(step, 0.5),
         quantile(step, 0.99),
         quantile(&stages[1].1, 0.5),
         quantile(&stages[1].1, 0.99),
-        args.episodes,
-        args.seed
+        timed.len(),
+        args.seed,
+        args.robot
     );
+}
+
+#[cfg(not(all(feature = "franka", feature = "robotiq")))]
+fn run_hardware(_: &Args, _: EnvConfig, _: &candle_core::Device) -> Result<()> {
+    bail!(
+        "--robot franka: this build has no hardware drivers; rebuild with \
+         `cargo run --release --features hardware --example sim_to_real -- --robot franka …` \
+         (add `v4l` for V4L2 cameras)"
+    )
+}
+
+/// The real robot: Franka + Robotiq + two cameras, an operator running the scene.
+#[cfg(all(feature = "franka", feature = "robotiq"))]
+fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> Result<()> {
+    use std::io::{BufRead, Write};
+
+    use docir::deploy::{resolve_target, OperatorScene};
+    use docir::hardware::{connect_arm, open_camera, HwGripper};
+    use docir::robot::franka::FrankaConfig;
+    use docir::robot::robotiq::RobotiqConfig;
+    use docir::robot::StdClock;
+
+    if args.true_masks {
+        bail!(
+            "--true-masks needs the simulator's ground truth; a real robot has learned masks only"
+        );
+    }
+    let need = |v: &Option<String>, flag: &str| {
+        v.clone()
+            .ok_or_else(|| anyhow::anyhow!("--robot franka needs {flag}"))
+    };
+    let ip = need(&args.arm_ip, "--arm-ip IP")?;
+    let gripper_spec = need(&args.gripper, "--gripper tcp:HOST:PORT|serial:DEV")?;
+    let base_spec = need(&args.camera_base, "--camera-base DEV")?;
+    let wrist_spec = need(&args.camera_wrist, "--camera-wrist DEV")?;
+    let max_steps = scene_cfg.episode_steps() as usize;
+    let mut controller = Controller::load(&args.policy, device)?;
+    let mut learned = load_segmenter(args, device)?;
+    let classes = learned.object_classes();
+    let target = args
+        .target
+        .as_deref()
+        .map(|t| resolve_target(&classes, t))
+        .transpose()?;
+    let cubes: Vec<String> = classes
+        .iter()
+        .filter(|c| c.starts_with("cube_"))
+        .cloned()
+        .collect();
+
+    // The envelope and the start pose come from the training scene: the robot's base frame
+    // is the simulator's, with the table top at z = 0 (calibrate the cameras to match).
+    let sim = SimRobot::new(SimEnv::new(scene_cfg)?, SimRobotConfig::default(), 0)?;
+    let home = sim.reset(0)?.proprio.ee_pos;
+    let mut env_cfg = sim.envelope_config(LimitStrategy::ClampWithWarn);
+    env_cfg.watchdog_us = 200_000;
+    env_cfg.max_command_age_us = 100_000;
+    let envelope =
+        SafetyEnvelope::new(env_cfg).map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+
+    let (w, h) = controller.frame_size();
+    println!("connecting: arm {ip}, gripper {gripper_spec}, cameras {base_spec} / {wrist_spec}");
+    let franka_cfg = FrankaConfig {
+        realtime: if args.ignore_realtime {
+            docir::robot::franka::RealtimeConfig::Ignore
+        } else {
+            docir::robot::franka::RealtimeConfig::Enforce
+        },
+        ..FrankaConfig::default()
+    };
+    let arm = connect_arm(&ip, franka_cfg)?;
+    let gripper = HwGripper::open(&gripper_spec, RobotiqConfig::default())?;
+    let base = open_camera(&base_spec, w as u32, h as u32)?;
+    let wrist = open_camera(&wrist_spec, w as u32, h as u32)?;
+    let mut rig = Rig {
+        arm: SafeArm::new(arm, envelope, StdClock::new()),
+        gripper,
+        base,
+        wrist,
+        max_step_m: sim.max_step_m(),
+        period: Some(std::time::Duration::from_millis(50)),
+    };
+
+    let check = rig.check(&mut learned, &controller, target.as_deref())?;
+    let names = |v: &[usize]| -> String {
+        v.iter()
+            .filter_map(|&i| classes.get(i).cloned())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    println!(
+        "arm TCP at ({:.3}, {:.3}, {:.3}) m: {}",
+        check.ee_pos[0],
+        check.ee_pos[1],
+        check.ee_pos[2],
+        if check.inside_envelope {
+            "inside the envelope"
+        } else {
+            "OUTSIDE the envelope"
+        }
+    );
+    println!(
+        "gripper: ready {}, position {:.2}, grasped {}",
+        check.gripper.ready, check.gripper.position, check.gripper.grasped
+    );
+    for ((size, seen), view) in check.views.iter().zip(["base", "wrist"]) {
+        println!("{view} camera: {size:?} frames, sees [{}]", names(seen));
+    }
+    if let (Some(t), Some(seen)) = (&target, check.target_seen) {
+        println!(
+            "target {t}: {}",
+            if seen {
+                "seen"
+            } else {
+                "NOT seen in either view"
+            }
+        );
+    }
+    if !check.inside_envelope {
+        bail!("the arm is outside the safety envelope; move it into the workspace by hand first");
+    }
+    if args.dry_run {
+        println!("dry run: connected, read state, checked envelope and frames; nothing moved");
+        return Ok(());
+    }
+    if !args.yes {
+        print!(
+            "the arm will move to ({:.3}, {:.3}, {:.3}) and run {} episodes; type `yes` to go on: ",
+            home[0], home[1], home[2], args.episodes
+        );
+        std::io::stdout().flush()?;
+        let mut line = String::new();
+        std::io::stdin().lock().read_line(&mut line)?;
+        if line.trim() != "yes" {
+            bail!("not confirmed; nothing moved");
+        }
+    }
+    rig.gripper
+        .activate()
+        .map_err(|e| anyhow::anyhow!("gripper activation: {e}"))?;
+    let mut scene = OperatorScene::new(
+        std::io::stdin().lock(),
+        std::io::stdout(),
+        if cubes.is_empty() {
+            classes.clone()
+        } else {
+            cubes
+        },
+        target,
+    )?;
+    let result = run_episodes(
+        &mut rig,
+        "real",
+        &mut scene,
+        &mut learned,
+        &mut controller,
+        args,
+        max_steps,
+        Some(home),
+    );
+    if let Some(e) = rig.safe_stop() {
+        eprintln!("{e}");
+    }
+    let reports = result?;
+    summarise(Some(&reports), None, args);
     Ok(())
 }
 

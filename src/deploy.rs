@@ -7,7 +7,7 @@
 //! turns RGB into segmentation ids (the learned segmenter, or the simulator's true masks).
 
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use docir_mask::IdMap;
 use docir_policy::{ActorCritic, ObsEncoder, PolicyError};
@@ -151,6 +151,43 @@ impl LearnedMasks {
     pub fn segmenter(&self) -> &Segmenter {
         &self.base
     }
+
+    /// The object class names, in object-index order.
+    pub fn object_classes(&self) -> Vec<String> {
+        self.base
+            .classes()
+            .class
+            .iter()
+            .filter(|c| c.kind == docir_segment::ClassKind::Object)
+            .map(|c| c.name.clone())
+            .collect()
+    }
+}
+
+/// The object class `name` stands for among `classes`: the class itself, or the one class
+/// ending in `_name` (a colour: `red` → `cube_red`), cubes first since Pick targets cubes.
+///
+/// # Errors
+/// [`DeployError::UnknownTarget`] listing the classes when nothing or several match.
+pub fn resolve_target(classes: &[String], name: &str) -> Result<String, DeployError> {
+    let name = name.trim().to_ascii_lowercase();
+    if let Some(c) = classes.iter().find(|c| **c == name) {
+        return Ok(c.clone());
+    }
+    let suffix = format!("_{name}");
+    let matches: Vec<&String> = classes.iter().filter(|c| c.ends_with(&suffix)).collect();
+    let cubes: Vec<&String> = matches
+        .iter()
+        .copied()
+        .filter(|c| c.starts_with("cube_"))
+        .collect();
+    match (cubes.as_slice(), matches.as_slice()) {
+        ([one], _) | ([], [one]) => Ok((*one).clone()),
+        _ => Err(DeployError::UnknownTarget {
+            target: name,
+            known: classes.join(", "),
+        }),
+    }
 }
 
 fn segmented(s: docir_segment::Segmentation) -> Segmented {
@@ -214,6 +251,15 @@ pub trait Scene {
     /// # Errors
     /// [`DeployError::Scene`].
     fn outcome(&mut self) -> Result<Outcome, DeployError>;
+
+    /// The verdict on an episode that used all `steps` without [`Scene::outcome`] deciding
+    /// (an operator judges a real episode here). By default a failure.
+    ///
+    /// # Errors
+    /// [`DeployError::Scene`].
+    fn verdict(&mut self, steps: usize) -> Result<Outcome, DeployError> {
+        Ok(Outcome::Failed(format!("not solved within {steps} steps")))
+    }
 }
 
 /// Where an episode stands.
@@ -334,6 +380,24 @@ pub struct Rig<A, C, G, B, W> {
     pub wrist: W,
     /// Metres per unit of policy action (the training config's `max_step`).
     pub max_step_m: f32,
+    /// Wall-clock control period on hardware (50 ms at 20 Hz): each step starts one period
+    /// after the previous one. `None` for a simulated robot, whose time advances per command.
+    pub period: Option<Duration>,
+}
+
+/// What [`Rig::check`] found, before anything moves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RigCheck {
+    /// The arm's measured TCP position, m.
+    pub ee_pos: [f32; 3],
+    /// Whether that position lies in the envelope's box (above the table clearance).
+    pub inside_envelope: bool,
+    /// The gripper's state.
+    pub gripper: GripperState,
+    /// Per view (base, wrist): frame size and the object indices the segmentation shows.
+    pub views: [((usize, usize), Vec<usize>); 2],
+    /// Whether the target (if one was named) is seen in either view.
+    pub target_seen: Option<bool>,
 }
 
 /// What one step saw and did, for the strips.
@@ -419,6 +483,123 @@ where
                 kind: e.kind(),
                 message: format!("{e}"),
             })
+    }
+
+    /// Reads everything once and moves nothing: arm and gripper state, one frame per camera
+    /// (checked against the policy's frame size) and its segmentation. `--dry-run` on
+    /// hardware is exactly this.
+    ///
+    /// # Errors
+    /// Driver, camera and segmenter errors; [`DeployError::FrameSize`]; an unknown target.
+    pub fn check(
+        &mut self,
+        perception: &mut dyn Perception,
+        controller: &Controller,
+        target: Option<&str>,
+    ) -> Result<RigCheck, DeployError> {
+        let (arm, gripper) = self.states()?;
+        let [base, wrist] = self.capture()?;
+        let expected = controller.frame_size();
+        for (view, name) in [(&base, "base"), (&wrist, "wrist")] {
+            if (view.width, view.height) != expected {
+                return Err(DeployError::FrameSize {
+                    view: name,
+                    got: (view.width, view.height),
+                    expected,
+                });
+            }
+        }
+        let segs = perception.segment([&base, &wrist])?;
+        let visible = |s: &Segmented| -> Vec<usize> {
+            let objects = s.id_map.objects();
+            (0..objects.len())
+                .filter(|&i| s.seg.contains(&objects[i]))
+                .collect()
+        };
+        let views = [
+            ((base.width, base.height), visible(&segs[0])),
+            ((wrist.width, wrist.height), visible(&segs[1])),
+        ];
+        let target_seen = match target {
+            Some(t) => {
+                let i = perception.target_index(t)?;
+                Some(views.iter().any(|(_, v)| v.contains(&i)))
+            }
+            None => None,
+        };
+        Ok(RigCheck {
+            ee_pos: arm.ee_pos,
+            inside_envelope: self.arm.envelope().effective_box().contains(&arm.ee_pos),
+            gripper,
+            views,
+            target_seen,
+        })
+    }
+
+    /// Moves the TCP to `home` (metres, robot base frame) in envelope-sized steps, paced by
+    /// [`Rig::period`], the gripper opened first. Used between real episodes, to bring the arm
+    /// back to the pose training episodes start from; stops safely on any fault.
+    ///
+    /// # Errors
+    /// Arm and gripper errors; [`DeployError::Interrupted`]; [`DeployError::Scene`] when
+    /// `home` is not reached within `max_steps` commands (e.g. it lies outside the envelope).
+    pub fn go_home(
+        &mut self,
+        home: [f32; 3],
+        tolerance_m: f32,
+        max_steps: usize,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<usize, DeployError> {
+        let result = self.go_home_inner(home, tolerance_m, max_steps, interrupted);
+        if result.is_err() {
+            let _ = self.safe_stop();
+        }
+        result
+    }
+
+    fn go_home_inner(
+        &mut self,
+        home: [f32; 3],
+        tolerance_m: f32,
+        max_steps: usize,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<usize, DeployError> {
+        self.gripper
+            .open()
+            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        let mut next_start = Instant::now();
+        for n in 0..=max_steps {
+            let (arm, _) = self.states()?;
+            let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
+            let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if dist <= tolerance_m {
+                return Ok(n);
+            }
+            if n == max_steps {
+                break;
+            }
+            if interrupted() {
+                return Err(DeployError::Interrupted);
+            }
+            if let Some(p) = self.period {
+                pace(&mut next_start, p);
+            }
+            // One envelope-sized step along the way (the envelope would clamp a longer one).
+            let step = self.max_step_m.min(dist);
+            let delta = d.map(|v| v / dist * step / self.max_step_m);
+            let now = self.arm.now_us();
+            let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
+            self.arm
+                .command_ee_delta(&cmd)
+                .map_err(|e| DeployError::Arm {
+                    kind: e.kind(),
+                    message: format!("{e}"),
+                })?;
+        }
+        Err(DeployError::Scene(format!(
+            "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
+            home[0], home[1], home[2]
+        )))
     }
 
     /// Stops safely: the arm holds its position, the gripper stays as it is. Errors here are
@@ -530,7 +711,11 @@ where
                 None => why,
             })
         };
+        let mut next_start = Instant::now();
         for _ in 0..max_steps {
+            if let Some(p) = self.period {
+                pace(&mut next_start, p);
+            }
             if interrupted() {
                 report.fault = stop(self, DeployError::Interrupted.to_string());
                 return Ok(report);
@@ -564,8 +749,32 @@ where
                 }
             }
         }
-        report.fault = Some(format!("not solved within {max_steps} steps"));
+        // The step budget is spent: hold still while the scene (an operator) judges.
+        if let Some(e) = self.safe_stop() {
+            report.fault = Some(e);
+            return Ok(report);
+        }
+        match scene.verdict(max_steps) {
+            Ok(Outcome::Success) => report.success = true,
+            Ok(Outcome::Failed(why)) => report.fault = Some(why),
+            Ok(Outcome::Running) => {
+                report.fault = Some(format!("not solved within {max_steps} steps"));
+            }
+            Err(e) => report.fault = Some(e.to_string()),
+        }
         Ok(report)
+    }
+}
+
+/// Sleeps until `next`, then sets `next` one `period` later (skipping missed periods, so a
+/// slow step is not followed by a burst).
+fn pace(next: &mut Instant, period: Duration) {
+    let now = Instant::now();
+    if *next > now {
+        std::thread::sleep(*next - now);
+        *next += period;
+    } else {
+        *next = now + period;
     }
 }
 
@@ -690,5 +899,121 @@ impl Perception for TrueMasks {
     fn target_index(&self, _target: &str) -> Result<usize, DeployError> {
         // The simulator knows the target by index; the name is for people.
         Ok(self.robot.observation().target)
+    }
+}
+
+/// A real scene run by a person: before each episode they lay out the objects and press
+/// Enter; after it they say whether it succeeded. Targets are named by the operator
+/// (`fixed`) or drawn from the object classes by the episode seed, as in the paper's
+/// protocol of random targets.
+#[derive(Debug)]
+pub struct OperatorScene<R, W> {
+    input: R,
+    output: W,
+    targets: Vec<String>,
+    fixed: Option<String>,
+    current: Option<String>,
+    episode: usize,
+}
+
+impl<R: std::io::BufRead, W: std::io::Write> OperatorScene<R, W> {
+    /// A scene that asks on `output` and reads answers from `input` (stdin/stdout in the
+    /// example). `targets` are the object classes to draw from; `fixed` names one for every
+    /// episode.
+    ///
+    /// # Errors
+    /// [`DeployError::UnknownTarget`] if `fixed` is not among `targets`, or `targets` is
+    /// empty.
+    pub fn new(
+        input: R,
+        output: W,
+        targets: Vec<String>,
+        fixed: Option<String>,
+    ) -> Result<Self, DeployError> {
+        let unknown = |t: &str| DeployError::UnknownTarget {
+            target: t.to_string(),
+            known: targets.join(", "),
+        };
+        if let Some(t) = &fixed {
+            if !targets.contains(t) {
+                return Err(unknown(t));
+            }
+        }
+        if targets.is_empty() {
+            return Err(unknown(fixed.as_deref().unwrap_or("(any)")));
+        }
+        Ok(Self {
+            input,
+            output,
+            targets,
+            fixed,
+            current: None,
+            episode: 0,
+        })
+    }
+
+    fn say(&mut self, text: &str) -> Result<(), DeployError> {
+        write!(self.output, "{text}")
+            .and_then(|()| self.output.flush())
+            .map_err(|e| DeployError::Scene(format!("operator console: {e}")))
+    }
+
+    fn ask(&mut self, question: &str) -> Result<String, DeployError> {
+        self.say(question)?;
+        let mut line = String::new();
+        let n = self
+            .input
+            .read_line(&mut line)
+            .map_err(|e| DeployError::Scene(format!("operator console: {e}")))?;
+        if n == 0 {
+            return Err(DeployError::Scene("operator console closed".into()));
+        }
+        Ok(line.trim().to_ascii_lowercase())
+    }
+}
+
+impl<R: std::io::BufRead, W: std::io::Write> Scene for OperatorScene<R, W> {
+    fn reset(&mut self, seed: u64) -> Result<String, DeployError> {
+        let target = match &self.fixed {
+            Some(t) => t.clone(),
+            None => {
+                // SplitMix64 of the seed: the same seed names the same target.
+                let mut z = seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
+                z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+                z ^= z >> 31;
+                self.targets[(z % self.targets.len() as u64) as usize].clone()
+            }
+        };
+        self.episode += 1;
+        let answer = self.ask(&format!(
+            "\nepisode {} (seed {seed}): lay out the objects at random, target `{target}`; \
+             Enter to start, q to quit: ",
+            self.episode
+        ))?;
+        if answer == "q" || answer == "quit" {
+            return Err(DeployError::Scene("the operator quit".into()));
+        }
+        self.current = Some(target.clone());
+        Ok(target)
+    }
+
+    fn outcome(&mut self) -> Result<Outcome, DeployError> {
+        // Nobody watches the loop step by step; the operator judges at the end.
+        Ok(Outcome::Running)
+    }
+
+    fn verdict(&mut self, steps: usize) -> Result<Outcome, DeployError> {
+        let target = self.current.clone().unwrap_or_default();
+        loop {
+            let answer = self.ask(&format!(
+                "{steps} steps done: is `{target}` lifted in the gripper? [y/n]: "
+            ))?;
+            match answer.as_str() {
+                "y" | "yes" => return Ok(Outcome::Success),
+                "n" | "no" => return Ok(Outcome::Failed("the operator judged it failed".into())),
+                _ => self.say("please answer y or n\n")?,
+            }
+        }
     }
 }

@@ -10,3 +10,6 @@ pub use docir_segment as segment;
 pub use docir_sim as sim;
 
 pub mod deploy;
+
+#[cfg(all(feature = "franka", feature = "robotiq"))]
+pub mod hardware;

@@ -56,6 +56,7 @@ fn sim_rig(
         base: robot.base_camera(),
         wrist: robot.wrist_camera(),
         max_step_m: robot.max_step_m(),
+        period: None,
     }
 }
 
@@ -190,6 +191,7 @@ fn mock_rig(
         base: base.clone(),
         wrist: wrist.clone(),
         max_step_m: 0.025,
+        period: None,
     }
 }
 
@@ -257,4 +259,101 @@ fn a_driver_error_holds_the_arm_and_fails_the_episode() {
     gripper.done();
     base.done();
     wrist.done();
+}
+
+#[test]
+fn an_operator_scene_draws_targets_by_seed_and_asks_for_the_verdict() {
+    use docir::deploy::OperatorScene;
+    let targets = vec!["cube_red".to_string(), "cube_green".to_string()];
+    // Episode 1: Enter, then an unclear answer and `y`; episode 2: Enter and `n`; then `q`.
+    let input: &[u8] = b"\nmaybe\ny\n\nn\nq\n";
+    let mut out = Vec::new();
+    {
+        let mut scene = OperatorScene::new(input, &mut out, targets.clone(), None).unwrap();
+        let t1 = scene.reset(3).unwrap();
+        assert!(targets.contains(&t1));
+        assert_eq!(scene.outcome().unwrap(), Outcome::Running);
+        assert_eq!(scene.verdict(60).unwrap(), Outcome::Success);
+        scene.reset(4).unwrap();
+        assert!(matches!(scene.verdict(60).unwrap(), Outcome::Failed(_)));
+        let e = scene.reset(5).unwrap_err();
+        assert!(e.to_string().contains("quit"), "{e}");
+    }
+    let said = String::from_utf8(out).unwrap();
+    assert!(said.contains("please answer y or n"), "{said}");
+    // The same seed names the same target; a fixed target is checked against the classes.
+    let draw = |seed| {
+        let mut s = OperatorScene::new(&b"\n"[..], Vec::new(), targets.clone(), None).unwrap();
+        s.reset(seed).unwrap()
+    };
+    assert_eq!(draw(17), draw(17));
+    assert!(
+        (0..20).map(draw).any(|t| t != draw(0)),
+        "seeds never change the target"
+    );
+    let e =
+        OperatorScene::new(&b""[..], Vec::new(), targets, Some("cube_blue".into())).unwrap_err();
+    assert!(matches!(e, DeployError::UnknownTarget { .. }), "{e}");
+}
+
+#[test]
+fn targets_resolve_by_class_or_colour() {
+    use docir::deploy::resolve_target;
+    let classes: Vec<String> = ["cube_red", "cube_green", "plate_white", "plate_red"]
+        .map(String::from)
+        .to_vec();
+    assert_eq!(
+        resolve_target(&classes, "cube_green").unwrap(),
+        "cube_green"
+    );
+    // Pick targets cubes: `red` is the red cube, not the red plate.
+    assert_eq!(resolve_target(&classes, "Red").unwrap(), "cube_red");
+    assert_eq!(resolve_target(&classes, "white").unwrap(), "plate_white");
+    let e = resolve_target(&classes, "blue").unwrap_err();
+    assert!(e.to_string().contains("cube_red, cube_green"), "{e}");
+}
+
+#[test]
+fn a_check_reads_everything_and_moves_nothing() {
+    let robot = sim_robot(0);
+    let mut rig = sim_rig(&robot);
+    let obs = robot.reset(21).unwrap();
+    let controller = tiny_controller(obs.id_map.num_objects());
+    let mut truth = TrueMasks::new(robot.clone());
+    let before = robot.observation().proprio.ee_pos;
+    let check = rig.check(&mut truth, &controller, Some("any")).unwrap();
+    assert!(check.inside_envelope, "{:?}", check.ee_pos);
+    assert_eq!(check.views[0].0, (SIZE, SIZE));
+    assert!(!check.views[0].1.is_empty(), "the base view sees no object");
+    assert_eq!(check.target_seen, Some(true));
+    assert_eq!(
+        robot.observation().proprio.ee_pos,
+        before,
+        "check moved the arm"
+    );
+}
+
+#[test]
+fn go_home_reaches_the_start_pose_through_the_envelope_at_the_period() {
+    let robot = sim_robot(0);
+    let mut rig = sim_rig(&robot);
+    let home = robot.reset(2).unwrap().proprio.ee_pos;
+    // Move away, then come back.
+    let away = [home[0] + 0.06, home[1] - 0.04, home[2] + 0.05];
+    rig.period = Some(std::time::Duration::from_millis(2));
+    let t = std::time::Instant::now();
+    let steps = rig.go_home(away, 0.005, 50, &|| false).unwrap();
+    assert!(steps >= 2, "{steps}");
+    assert!(t.elapsed() >= std::time::Duration::from_millis(2 * (steps as u64 - 1)));
+    let back = rig.go_home(home, 0.005, 50, &|| false).unwrap();
+    assert!(back >= 2);
+    let p = robot.observation().proprio.ee_pos;
+    let d: f32 = (0..3).map(|i| (p[i] - home[i]).powi(2)).sum::<f32>().sqrt();
+    assert!(d <= 0.006, "{d}");
+    // Outside the envelope (below the table) it cannot arrive: an error, the arm held.
+    let e = rig
+        .go_home([home[0], home[1], -0.5], 0.005, 10, &|| false)
+        .unwrap_err();
+    assert!(e.to_string().contains("not reached"), "{e}");
+    assert_eq!(rig.arm.envelope().stats().refused, 0);
 }

@@ -1,6 +1,6 @@
 //! Camera backends (`std`): [`ImageSequenceCamera`] replays a folder of PNGs; with the `v4l`
 //! feature, [`V4lCamera`] reads a UVC device (RealSense D435 / D405 colour stream) through
-//! Video4Linux2.
+//! Video4Linux2; [`ResizedCamera`] brings any of them to the policy's resolution.
 
 use std::path::{Path, PathBuf};
 use std::string::{String, ToString};
@@ -205,6 +205,175 @@ impl Camera for ImageSequenceCamera {
         };
         self.seq += 1;
         Ok(info)
+    }
+}
+
+/// Errors of [`ResizedCamera`]: the wrapped camera's, or a wrong output buffer.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ResizeError<E: core::fmt::Debug + core::fmt::Display> {
+    /// The wrapped camera failed.
+    #[error("{0}")]
+    Camera(E),
+    /// The caller's buffer has the wrong size for the output resolution.
+    #[error("camera: buffer has {got} bytes, a {width}x{height} frame needs {expected}")]
+    BufferSize {
+        /// Output width.
+        width: u32,
+        /// Output height.
+        height: u32,
+        /// `width * height * 3`.
+        expected: usize,
+        /// The buffer's length.
+        got: usize,
+    },
+    /// The wrapped camera's frame is smaller than the output.
+    #[error("camera gives {got:?} frames, smaller than the requested {wanted:?}")]
+    TooSmall {
+        /// The wrapped camera's `(width, height)`.
+        got: (u32, u32),
+        /// The output `(width, height)`.
+        wanted: (u32, u32),
+    },
+}
+
+impl<E: Error + core::fmt::Display> Error for ResizeError<E> {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            ResizeError::Camera(e) => e.kind(),
+            ResizeError::BufferSize { .. } => ErrorKind::InvalidCommand,
+            ResizeError::TooSmall { .. } => ErrorKind::NotReady,
+        }
+    }
+}
+
+/// Delivers another camera's frames at the policy's resolution: the largest centred crop of
+/// the output's aspect ratio, averaged down by area (a 640×480 RealSense frame becomes the
+/// 64×64 the policy and segmenter were trained on, without aliasing the cubes away).
+#[derive(Debug)]
+pub struct ResizedCamera<C> {
+    inner: C,
+    size: (u32, u32),
+    scratch: Vec<u8>,
+}
+
+impl<C: Camera> ResizedCamera<C> {
+    /// Wraps `inner`, delivering `width × height` frames.
+    ///
+    /// # Errors
+    /// [`ResizeError::TooSmall`] if `inner` delivers frames smaller than that (or of zero
+    /// size), and the inner camera's error if it cannot say its resolution.
+    pub fn new(mut inner: C, width: u32, height: u32) -> Result<Self, ResizeError<C::Error>>
+    where
+        C::Error: core::fmt::Display,
+    {
+        let (iw, ih) = inner.resolution().map_err(ResizeError::Camera)?;
+        if width == 0 || height == 0 || iw < width || ih < height {
+            return Err(ResizeError::TooSmall {
+                got: (iw, ih),
+                wanted: (width, height),
+            });
+        }
+        Ok(Self {
+            inner,
+            size: (width, height),
+            scratch: std::vec![0; rgb_len(iw, ih)],
+        })
+    }
+
+    /// The wrapped camera.
+    pub fn inner(&self) -> &C {
+        &self.inner
+    }
+}
+
+/// Centred crop of `(iw, ih)` to the aspect of `(ow, oh)`, then box-filter (area) resize.
+fn crop_resize(src: &[u8], iw: usize, ih: usize, dst: &mut [u8], ow: usize, oh: usize) {
+    // Crop size: as large as fits with ow:oh aspect.
+    let (cw, ch) = if iw * oh >= ih * ow {
+        (ih * ow / oh, ih)
+    } else {
+        (iw, iw * oh / ow)
+    };
+    let (x0, y0) = ((iw - cw) / 2, (ih - ch) / 2);
+    for oy in 0..oh {
+        let (sy0, sy1) = (
+            y0 + oy * ch / oh,
+            y0 + ((oy + 1) * ch / oh).max(oy * ch / oh + 1),
+        );
+        for ox in 0..ow {
+            let (sx0, sx1) = (
+                x0 + ox * cw / ow,
+                x0 + ((ox + 1) * cw / ow).max(ox * cw / ow + 1),
+            );
+            let mut acc = [0u32; 3];
+            for sy in sy0..sy1 {
+                for sx in sx0..sx1 {
+                    let p = (sy * iw + sx) * 3;
+                    for c in 0..3 {
+                        acc[c] += u32::from(src[p + c]);
+                    }
+                }
+            }
+            let n = ((sy1 - sy0) * (sx1 - sx0)) as u32;
+            let q = (oy * ow + ox) * 3;
+            for c in 0..3 {
+                dst[q + c] = ((acc[c] + n / 2) / n) as u8;
+            }
+        }
+    }
+}
+
+impl<C: Camera> ErrorType for ResizedCamera<C>
+where
+    C::Error: core::fmt::Display,
+{
+    type Error = ResizeError<C::Error>;
+}
+
+impl<C: Camera> Camera for ResizedCamera<C>
+where
+    C::Error: core::fmt::Display,
+{
+    fn resolution(&mut self) -> Result<(u32, u32), Self::Error> {
+        Ok(self.size)
+    }
+
+    fn capture_into(&mut self, rgb: &mut [u8]) -> Result<FrameInfo, Self::Error> {
+        let (w, h) = self.size;
+        if rgb.len() != rgb_len(w, h) {
+            return Err(ResizeError::BufferSize {
+                width: w,
+                height: h,
+                expected: rgb_len(w, h),
+                got: rgb.len(),
+            });
+        }
+        let (iw, ih) = self.inner.resolution().map_err(ResizeError::Camera)?;
+        if iw < w || ih < h {
+            return Err(ResizeError::TooSmall {
+                got: (iw, ih),
+                wanted: (w, h),
+            });
+        }
+        self.scratch.resize(rgb_len(iw, ih), 0);
+        let info = self
+            .inner
+            .capture_into(&mut self.scratch)
+            .map_err(ResizeError::Camera)?;
+        crop_resize(
+            &self.scratch,
+            iw as usize,
+            ih as usize,
+            rgb,
+            w as usize,
+            h as usize,
+        );
+        Ok(FrameInfo {
+            width: w,
+            height: h,
+            ..info
+        })
     }
 }
 
@@ -415,6 +584,56 @@ mod tests {
             cam.capture_into(&mut small),
             Err(CameraError::BufferSize { .. })
         ));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn resized_camera_crops_the_centre_and_averages_by_area() {
+        let d = tmpdir("resize");
+        // 8x4 frame: left quarter and right quarter are cropped away (aspect 1:1 → 4x4 crop),
+        // the centre 4x4 holds 2x2 blocks of 0 / 100 / 200 / 40 (+ rounding).
+        let mut img = image::RgbImage::from_pixel(8, 4, image::Rgb([255, 255, 255]));
+        for y in 0..4u32 {
+            for x in 2..6u32 {
+                let v = match (x < 4, y < 2) {
+                    (true, true) => 0,
+                    (false, true) => 100,
+                    (true, false) => 200,
+                    (false, false) => {
+                        if (x + y) % 2 == 0 {
+                            40
+                        } else {
+                            41
+                        }
+                    }
+                };
+                img.put_pixel(x, y, image::Rgb([v, v, v]));
+            }
+        }
+        img.save(d.join("0.png")).unwrap();
+        let seq = ImageSequenceCamera::open(&d, 20.0, true).unwrap();
+        let mut cam = ResizedCamera::new(seq, 2, 2).unwrap();
+        assert_eq!(cam.resolution().unwrap(), (2, 2));
+        let f = cam.capture().unwrap();
+        assert_eq!((f.info.width, f.info.height, f.info.seq), (2, 2, 0));
+        assert_eq!(
+            f.rgb,
+            std::vec![0, 0, 0, 100, 100, 100, 200, 200, 200, 41, 41, 41]
+        );
+        let mut wrong = [0u8; 11];
+        let e = cam.capture_into(&mut wrong).unwrap_err();
+        assert_eq!(e.kind(), ErrorKind::InvalidCommand);
+        let seq = ImageSequenceCamera::open(&d, 20.0, true).unwrap();
+        let e = ResizedCamera::new(seq, 16, 16).unwrap_err();
+        assert!(
+            matches!(e, ResizeError::TooSmall { got: (8, 4), .. }),
+            "{e}"
+        );
+        // The inner camera's errors keep their kind.
+        let seq = ImageSequenceCamera::open(&d, 20.0, false).unwrap();
+        let mut once = ResizedCamera::new(seq, 4, 4).unwrap();
+        once.capture().unwrap();
+        assert_eq!(once.capture().unwrap_err().kind(), ErrorKind::FrameDropped);
         std::fs::remove_dir_all(&d).unwrap();
     }
 

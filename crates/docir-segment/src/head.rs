@@ -2,16 +2,18 @@
 //! fused with two 3×3 convolutions over the full-resolution RGB. The RGB branch keeps small
 //! objects and boundaries that patch-sized logits alone would make blocky.
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
 
 use crate::config::SegmenterConfig;
 use crate::error::Result;
 use crate::interp;
 use crate::vit::{take, Lin, TensorMap};
 
-/// A 3×3 "same" convolution on NCHW tensors as one matrix product over nine shifted copies
-/// (concatenated along channels, which copies whole planes), so the forward pass and both
-/// gradients run on gemm; candle's own conv2d input gradient is a slow direct loop.
+/// A 3×3 "same" convolution on pixel-major `(B, H, W, C)` tensors as one matrix product:
+/// the im2col is a single `index_select` of padded pixel rows, so the forward pass is one
+/// gemm and the backward pass two gemms and one `index_add`. (Shifted views concatenated
+/// along channels, or one product per sample, make candle's backward allocate and add a
+/// full-size zero tensor per view or sample; that was 90% of a training step.)
 #[derive(Debug, Clone)]
 struct Conv3 {
     /// `(out, in, 3, 3)` as stored; reordered on every forward so a training `Var` behind it
@@ -29,44 +31,56 @@ impl Conv3 {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
+        let (b, h, w, c) = x.dims4()?;
         let (out, inp, _, _) = self.w.dims4()?;
-        let p = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-        let mut cols = Vec::with_capacity(9);
-        for dy in 0..3 {
-            let row = p.narrow(2, dy, h)?;
-            for dx in 0..3 {
-                cols.push(row.narrow(3, dx, w)?);
+        let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let rows = p.reshape((b * (h + 2) * (w + 2), c))?;
+        let cols = rows
+            .index_select(&im2col_index(b, h, w, x.device())?, 0)?
+            .reshape((b * h * w, 9 * c))?;
+        // Column order (ky, kx, in): weight (out, in, ky, kx) -> (ky, kx, in, out).
+        let wm = self.w.permute((2, 3, 1, 0))?.reshape((9 * inp, out))?;
+        let y = cols.matmul(&wm)?.broadcast_add(&self.b)?;
+        Ok(y.reshape((b, h, w, out))?)
+    }
+}
+
+/// Row indices into the padded `(B·(H+2)·(W+2), C)` pixel rows, pixel by pixel, its nine
+/// neighbours in `(ky, kx)` order.
+fn im2col_index(b: usize, h: usize, w: usize, dev: &Device) -> Result<Tensor> {
+    let (ph, pw) = (h + 2, w + 2);
+    let mut idx = Vec::with_capacity(9 * b * h * w);
+    for bi in 0..b {
+        for y in 0..h {
+            for x in 0..w {
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        idx.push(((bi * ph + y + dy) * pw + x + dx) as u32);
+                    }
+                }
             }
         }
-        // Column order (ky, kx, in): weight (out, in, ky, kx) -> (out, ky, kx, in).
-        let wm = self.w.permute((0, 2, 3, 1))?.reshape((out, 9 * inp))?;
-        let xc = Tensor::cat(&cols, 1)?.reshape((b, 9 * c, h * w))?;
-        let y = per_sample_matmul(&wm, &xc)?.broadcast_add(&self.b.reshape((1, out, 1))?)?;
-        Ok(y.reshape((b, out, h, w))?)
     }
+    let n = idx.len();
+    Ok(Tensor::from_vec(idx, n, dev)?)
 }
 
-/// `w (O, K) × x[b] (K, N)` for every `b`, stacked to `(B, O, N)`. candle's batched matmul
-/// with a broadcast left operand is several times slower than separate products.
-fn per_sample_matmul(w: &Tensor, x: &Tensor) -> Result<Tensor> {
-    let b = x.dim(0)?;
-    if b == 1 {
-        return Ok(w.matmul(&x.squeeze(0)?)?.unsqueeze(0)?);
-    }
-    let parts = (0..b)
-        .map(|i| Ok(w.matmul(&x.get(i)?)?))
-        .collect::<Result<Vec<_>>>()?;
-    Ok(Tensor::stack(&parts, 0)?)
-}
-
-/// A 1×1 convolution on NCHW tensors (weight `(out, in)`).
+/// A 1×1 convolution on pixel-major `(B, H, W, C)` tensors (weight `(out, in)`).
 fn conv1x1(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
+    let (b, h, wd, c) = x.dims4()?;
     let out = w.dim(0)?;
-    let y = per_sample_matmul(w, &x.reshape((b, c, h * wd))?)?
-        .broadcast_add(&bias.reshape((1, out, 1))?)?;
-    Ok(y.reshape((b, out, h, wd))?)
+    let y = x
+        .reshape((b * h * wd, c))?
+        .matmul(&w.t()?)?
+        .broadcast_add(bias)?;
+    Ok(y.reshape((b, h, wd, out))?)
+}
+
+/// Upsamples a pixel-major patch grid `(B, rows, cols, C)` to `(B, H, W, C)`.
+fn upsample_nhwc(x: &Tensor, rm: &Tensor, cm: &Tensor) -> Result<Tensor> {
+    // The patch grids are small: resample in NCHW, then one copy back to pixel-major.
+    let up = interp::resample_nchw(&x.permute((0, 3, 1, 2))?.contiguous()?, rm, cm)?;
+    Ok(up.permute((0, 2, 3, 1))?.contiguous()?)
 }
 
 /// The segmentation head.
@@ -117,21 +131,19 @@ impl Decoder {
         let dev = f.device();
         let rm = interp::matrix(interp::bilinear_weights(h, rows), h, rows, dev)?;
         let cm = interp::matrix(interp::bilinear_weights(w, cols), w, cols, dev)?;
-        // The patch grids are small: reorder them to NCHW before upsampling.
-        let up_f = interp::resample_nchw(&f.permute((0, 3, 1, 2))?.contiguous()?, &rm, &cm)?;
-        let up_pl = interp::resample_nchw(&pl.permute((0, 3, 1, 2))?.contiguous()?, &rm, &cm)?;
-        let s = self.stem1.forward(image)?.relu()?;
+        let up_f = upsample_nhwc(&f, &rm, &cm)?;
+        let up_pl = upsample_nhwc(&pl, &rm, &cm)?;
+        let img = image.permute((0, 2, 3, 1))?.contiguous()?;
+        let s = self.stem1.forward(&img)?.relu()?;
         let s = self.stem2.forward(&s)?.relu()?;
-        let x = self.fuse.forward(&Tensor::cat(&[&up_f, &s], 1)?)?.relu()?;
-        let logits = (conv1x1(&x, &self.cls_w, &self.cls_b)? + up_pl)?;
-        Ok(logits.permute((0, 2, 3, 1))?)
+        let x = self.fuse.forward(&Tensor::cat(&[&up_f, &s], 3)?)?.relu()?;
+        Ok((conv1x1(&x, &self.cls_w, &self.cls_b)? + up_pl)?)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
 
     #[test]
     fn conv3_matches_a_direct_convolution() {
@@ -144,7 +156,8 @@ mod tests {
         map.insert("c.bias".into(), b.clone());
         let c = Conv3::new(&map, "c", inp, out).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, inp, h, w), &dev).unwrap();
-        let ours = c.forward(&x).unwrap();
+        let nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+        let ours = c.forward(&nhwc).unwrap().permute((0, 3, 1, 2)).unwrap();
         let reference = x
             .conv2d(&wt, 1, 1, 1, 1)
             .unwrap()
@@ -161,5 +174,63 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert!(diff < 1e-4, "{diff}");
+    }
+}
+
+#[cfg(test)]
+mod grad_tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn conv3_gradients_match_candles_conv2d() {
+        let dev = Device::Cpu;
+        let (inp, out, h, w) = (3, 2, 5, 4);
+        let wt =
+            Var::from_tensor(&Tensor::randn(0f32, 1.0, (out, inp, 3, 3), &dev).unwrap()).unwrap();
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, out, &dev).unwrap()).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, inp, h, w), &dev).unwrap()).unwrap();
+        let probe = Tensor::randn(0f32, 1.0, (2, out, h, w), &dev).unwrap();
+        let c = Conv3 {
+            w: wt.as_tensor().clone(),
+            b: b.as_tensor().clone(),
+        };
+        let nhwc = x.as_tensor().permute((0, 2, 3, 1)).unwrap();
+        let ours = c.forward(&nhwc).unwrap().permute((0, 3, 1, 2)).unwrap();
+        let g1 = (ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let reference = x
+            .as_tensor()
+            .conv2d(wt.as_tensor(), 1, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.as_tensor().reshape((1, out, 1, 1)).unwrap())
+            .unwrap();
+        let g2 = (reference * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in [&wt, &b, &x] {
+            let a = g1.get(v.as_tensor()).unwrap();
+            let r = g2.get(v.as_tensor()).unwrap();
+            let d = max_abs(&(a - r).unwrap());
+            assert!(d < 1e-3, "gradient differs by {d}");
+        }
     }
 }
