@@ -370,7 +370,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         base,
         wrist,
         max_step_m: sim.max_step_m(),
-        period: Some(std::time::Duration::from_millis(50)),
+        period: Some(core::time::Duration::from_millis(50)),
     };
 
     let check = rig.check(&mut learned, &controller, target.as_deref())?;

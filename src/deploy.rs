@@ -6,8 +6,9 @@
 //! how it is scored: the simulator's ground truth, or an operator) and which [`Perception`]
 //! turns RGB into segmentation ids (the learned segmenter, or the simulator's true masks).
 
+use core::time::Duration;
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use docir_mask::IdMap;
 use docir_policy::{ActorCritic, ObsEncoder, PolicyError};

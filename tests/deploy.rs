@@ -340,11 +340,11 @@ fn go_home_reaches_the_start_pose_through_the_envelope_at_the_period() {
     let home = robot.reset(2).unwrap().proprio.ee_pos;
     // Move away, then come back.
     let away = [home[0] + 0.06, home[1] - 0.04, home[2] + 0.05];
-    rig.period = Some(std::time::Duration::from_millis(2));
+    rig.period = Some(core::time::Duration::from_millis(2));
     let t = std::time::Instant::now();
     let steps = rig.go_home(away, 0.005, 50, &|| false).unwrap();
     assert!(steps >= 2, "{steps}");
-    assert!(t.elapsed() >= std::time::Duration::from_millis(2 * (steps as u64 - 1)));
+    assert!(t.elapsed() >= core::time::Duration::from_millis(2 * (steps as u64 - 1)));
     let back = rig.go_home(home, 0.005, 50, &|| false).unwrap();
     assert!(back >= 2);
     let p = robot.observation().proprio.ee_pos;

@@ -30,7 +30,9 @@
 use std::string::{String, ToString};
 use std::sync::Arc;
 
-use franka::{FrankaError, OtgLimits, RealtimeConfig, Robot, TargetControlOptions};
+/// Whether libfranka insists on a real-time kernel (re-exported for [`FrankaConfig::realtime`]).
+pub use franka::RealtimeConfig;
+use franka::{FrankaError, OtgLimits, Robot, TargetControlOptions};
 
 use crate::envelope::Recover;
 use crate::error::{Error, ErrorKind, ErrorType};
