@@ -76,6 +76,12 @@ enum Cmd {
         /// AdamW weight decay.
         #[arg(long, default_value_t = 1e-4)]
         weight_decay: f64,
+        /// Largest random shift in pixels (0 disables).
+        #[arg(long, default_value_t = 4)]
+        max_shift: usize,
+        /// Smallest random-crop side fraction, resized back (1 disables; blurs small objects).
+        #[arg(long, default_value_t = 1.0)]
+        min_crop: f32,
         /// Colour-jitter strength (0 disables).
         #[arg(long, default_value_t = 0.2)]
         jitter: f32,
@@ -225,6 +231,8 @@ fn main() -> Result<()> {
             lr,
             weight_decay,
             jitter,
+            max_shift,
+            min_crop,
             eval_every,
             seed,
             quiet,
@@ -259,6 +267,8 @@ fn main() -> Result<()> {
                 trainable,
                 augment: Augment {
                     colour_jitter: jitter,
+                    max_shift,
+                    min_crop,
                     ..Augment::default()
                 },
                 eval_every,

@@ -47,7 +47,13 @@ pub struct Augment {
     pub noise: f32,
     /// Smallest side fraction of a random crop resized back to the frame size (1 = off).
     /// Only used when the whole network trains (cached features cannot be cropped).
+    /// Resampling blurs objects a few pixels across and moves their edges against the
+    /// nearest-neighbour labels, so it is off by default; prefer `max_shift`.
     pub min_crop: f32,
+    /// Largest random translation in pixels, edges replicated: pixel-exact labels, the
+    /// objects' scale kept (0 = off). Only used when the whole network trains.
+    #[serde(default)]
+    pub max_shift: usize,
 }
 
 impl Default for Augment {
@@ -56,7 +62,8 @@ impl Default for Augment {
             flip: true,
             colour_jitter: 0.2,
             noise: 3.0,
-            min_crop: 0.8,
+            min_crop: 1.0,
+            max_shift: 4,
         }
     }
 }
@@ -225,6 +232,34 @@ fn jitter(rgb: &mut [u8], a: &Augment, rng: &mut ChaCha8Rng) {
             px[ch] = v.round().clamp(0.0, 255.0) as u8;
         }
     }
+}
+
+/// Translates frame and labels by the same random whole-pixel offset, replicating edges.
+fn shift(
+    rgb: &[u8],
+    ids: &[u16],
+    w: usize,
+    h: usize,
+    max: usize,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<u8>, Vec<u16>) {
+    if max == 0 {
+        return (rgb.to_vec(), ids.to_vec());
+    }
+    let m = max as i64;
+    let (dx, dy) = (rng.random_range(-m..=m), rng.random_range(-m..=m));
+    let mut out_rgb = Vec::with_capacity(rgb.len());
+    let mut out_ids = Vec::with_capacity(ids.len());
+    for y in 0..h as i64 {
+        let sy = (y - dy).clamp(0, h as i64 - 1) as usize;
+        for x in 0..w as i64 {
+            let sx = (x - dx).clamp(0, w as i64 - 1) as usize;
+            let k = sy * w + sx;
+            out_rgb.extend_from_slice(&rgb[k * 3..k * 3 + 3]);
+            out_ids.push(ids[k]);
+        }
+    }
+    (out_rgb, out_ids)
 }
 
 fn crop(
@@ -514,6 +549,7 @@ pub fn finetune(
                 };
                 if !cached {
                     (rgb, ids) = crop(&rgb, &ids, w, h, cfg.augment.min_crop, &mut rng);
+                    (rgb, ids) = shift(&rgb, &ids, w, h, cfg.augment.max_shift, &mut rng);
                 }
                 jitter(&mut rgb, &cfg.augment, &mut rng);
                 imgs.push(seg.preprocess(&rgb, w, h)?);
@@ -843,6 +879,16 @@ mod tests {
         }
         let (cr, ci) = crop(&rgb, &ids, w, h, 0.5, &mut rng);
         assert_eq!((cr.len(), ci.len()), (rgb.len(), ids.len()));
+        for _ in 0..20 {
+            let (sr, si) = shift(&rgb, &ids, w, h, 2, &mut rng);
+            assert_eq!((sr.len(), si.len()), (rgb.len(), ids.len()));
+            // Every pixel keeps its own label: the shift moves both the same way.
+            for k in 0..w * h {
+                assert_eq!(u16::from(sr[k * 3] / 10), si[k]);
+            }
+        }
+        let moved = (0..20).any(|_| shift(&rgb, &ids, w, h, 2, &mut rng).1 != ids);
+        assert!(moved, "a shift of up to 2 px never moved anything");
         let mut j = rgb.clone();
         jitter(&mut j, &Augment::default(), &mut rng);
         assert_ne!(j, rgb);
