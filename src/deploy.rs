@@ -458,6 +458,21 @@ where
         ])
     }
 
+    /// Both frames, each checked to be `expected` (the policy's `(width, height)`).
+    fn capture_sized(&mut self, expected: (usize, usize)) -> Result<[View; 2], DeployError> {
+        let views = self.capture()?;
+        for (view, name) in views.iter().zip(["base", "wrist"]) {
+            if (view.width, view.height) != expected {
+                return Err(DeployError::FrameSize {
+                    view: name,
+                    got: (view.width, view.height),
+                    expected,
+                });
+            }
+        }
+        Ok(views)
+    }
+
     fn states(&mut self) -> Result<(ArmState, GripperState), DeployError> {
         let arm = self.arm.state().map_err(|e| DeployError::Arm {
             kind: e.kind(),
@@ -499,17 +514,7 @@ where
         target: Option<&str>,
     ) -> Result<RigCheck, DeployError> {
         let (arm, gripper) = self.states()?;
-        let [base, wrist] = self.capture()?;
-        let expected = controller.frame_size();
-        for (view, name) in [(&base, "base"), (&wrist, "wrist")] {
-            if (view.width, view.height) != expected {
-                return Err(DeployError::FrameSize {
-                    view: name,
-                    got: (view.width, view.height),
-                    expected,
-                });
-            }
-        }
+        let [base, wrist] = self.capture_sized(controller.frame_size())?;
         let segs = perception.segment([&base, &wrist])?;
         let visible = |s: &Segmented| -> Vec<usize> {
             let objects = s.id_map.objects();
@@ -551,56 +556,49 @@ where
         max_steps: usize,
         interrupted: &dyn Fn() -> bool,
     ) -> Result<usize, DeployError> {
-        let result = self.go_home_inner(home, tolerance_m, max_steps, interrupted);
+        let mut run = || -> Result<usize, DeployError> {
+            self.gripper
+                .open()
+                .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+            let mut next_start = Instant::now();
+            for n in 0..=max_steps {
+                let (arm, _) = self.states()?;
+                let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
+                let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+                if dist <= tolerance_m {
+                    return Ok(n);
+                }
+                if n == max_steps {
+                    break;
+                }
+                if interrupted() {
+                    return Err(DeployError::Interrupted);
+                }
+                if let Some(p) = self.period {
+                    pace(&mut next_start, p);
+                }
+                // One envelope-sized step along the way (the envelope would clamp a longer one).
+                let step = self.max_step_m.min(dist);
+                let delta = d.map(|v| v / dist * step / self.max_step_m);
+                let now = self.arm.now_us();
+                let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
+                self.arm
+                    .command_ee_delta(&cmd)
+                    .map_err(|e| DeployError::Arm {
+                        kind: e.kind(),
+                        message: format!("{e}"),
+                    })?;
+            }
+            Err(DeployError::Scene(format!(
+                "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
+                home[0], home[1], home[2]
+            )))
+        };
+        let result = run();
         if result.is_err() {
             let _ = self.safe_stop();
         }
         result
-    }
-
-    fn go_home_inner(
-        &mut self,
-        home: [f32; 3],
-        tolerance_m: f32,
-        max_steps: usize,
-        interrupted: &dyn Fn() -> bool,
-    ) -> Result<usize, DeployError> {
-        self.gripper
-            .open()
-            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
-        let mut next_start = Instant::now();
-        for n in 0..=max_steps {
-            let (arm, _) = self.states()?;
-            let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
-            let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-            if dist <= tolerance_m {
-                return Ok(n);
-            }
-            if n == max_steps {
-                break;
-            }
-            if interrupted() {
-                return Err(DeployError::Interrupted);
-            }
-            if let Some(p) = self.period {
-                pace(&mut next_start, p);
-            }
-            // One envelope-sized step along the way (the envelope would clamp a longer one).
-            let step = self.max_step_m.min(dist);
-            let delta = d.map(|v| v / dist * step / self.max_step_m);
-            let now = self.arm.now_us();
-            let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
-            self.arm
-                .command_ee_delta(&cmd)
-                .map_err(|e| DeployError::Arm {
-                    kind: e.kind(),
-                    message: format!("{e}"),
-                })?;
-        }
-        Err(DeployError::Scene(format!(
-            "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
-            home[0], home[1], home[2]
-        )))
     }
 
     /// Stops safely: the arm holds its position, the gripper stays as it is. Errors here are
@@ -621,17 +619,7 @@ where
     ) -> Result<StepRecord, DeployError> {
         let t0 = Instant::now();
         let mut timing = StepTiming::default();
-        let [mut base, mut wrist] = self.capture()?;
-        let expected = controller.frame_size();
-        for (view, name) in [(&base, "base"), (&wrist, "wrist")] {
-            if (view.width, view.height) != expected {
-                return Err(DeployError::FrameSize {
-                    view: name,
-                    got: (view.width, view.height),
-                    expected,
-                });
-            }
-        }
+        let [mut base, mut wrist] = self.capture_sized(controller.frame_size())?;
         let (arm, gripper) = self.states()?;
         timing.capture_ms = ms(t0);
 

@@ -163,16 +163,7 @@ mod tests {
             .unwrap()
             .broadcast_add(&b.reshape((1, out, 1, 1)).unwrap())
             .unwrap();
-        let diff = (ours - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = crate::tests::max_abs_diff(&ours, &reference);
         assert!(diff < 1e-4, "{diff}");
     }
 }
@@ -181,17 +172,6 @@ mod tests {
 mod grad_tests {
     use super::*;
     use candle_core::{Device, Var};
-
-    fn max_abs(t: &Tensor) -> f32 {
-        t.abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
 
     #[test]
     fn conv3_gradients_match_candles_conv2d() {
@@ -229,7 +209,7 @@ mod grad_tests {
         for v in [&wt, &b, &x] {
             let a = g1.get(v.as_tensor()).unwrap();
             let r = g2.get(v.as_tensor()).unwrap();
-            let d = max_abs(&(a - r).unwrap());
+            let d = crate::tests::max_abs_diff(a, r);
             assert!(d < 1e-3, "gradient differs by {d}");
         }
     }

@@ -51,7 +51,7 @@ pub(crate) fn tmp_dir(name: &str) -> std::path::PathBuf {
     d
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
         .unwrap()
         .abs()
