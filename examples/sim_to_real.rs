@@ -76,6 +76,9 @@ struct Args {
     /// Hardware: the target, by class name or colour (e.g. `red` → `cube_red`).
     #[arg(long)]
     target: Option<String>,
+    /// Segment the two views one after the other instead of on two threads.
+    #[arg(long)]
+    serial_segmentation: bool,
     /// candle device.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -187,8 +190,10 @@ fn run_sim(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> R
 }
 
 fn load_segmenter(args: &Args, device: &candle_core::Device) -> Result<LearnedMasks> {
-    LearnedMasks::load(&args.segmenter, device)
-        .with_context(|| format!("loading the segmenter in {}", args.segmenter.display()))
+    let mut masks = LearnedMasks::load(&args.segmenter, device)
+        .with_context(|| format!("loading the segmenter in {}", args.segmenter.display()))?;
+    masks.set_parallel(!args.serial_segmentation);
+    Ok(masks)
 }
 
 /// Runs `args.episodes` episodes, printing each and drawing the first `args.strips`. With

@@ -113,6 +113,7 @@ pub trait Perception {
 pub struct LearnedMasks {
     base: Segmenter,
     wrist: Option<Segmenter>,
+    parallel: bool,
 }
 
 impl LearnedMasks {
@@ -121,6 +122,7 @@ impl LearnedMasks {
         Self {
             base: segmenter,
             wrist: None,
+            parallel: true,
         }
     }
 
@@ -129,6 +131,7 @@ impl LearnedMasks {
         Self {
             base,
             wrist: Some(wrist),
+            parallel: true,
         }
     }
 
@@ -146,6 +149,13 @@ impl LearnedMasks {
         } else {
             Ok(Self::shared(Segmenter::load(dir, device)?))
         }
+    }
+
+    /// With a segmenter per view, run the two on two threads (default) or one after the
+    /// other. The two small models each leave most of a core idle in their many small
+    /// kernels; side by side they take little more than one of them.
+    pub fn set_parallel(&mut self, parallel: bool) {
+        self.parallel = parallel;
     }
 
     /// The base view's segmenter (its class list names targets).
@@ -202,6 +212,17 @@ impl Perception for LearnedMasks {
     fn segment(&mut self, views: [&View; 2]) -> Result<[Segmented; 2], DeployError> {
         let [b, w] = views;
         match &self.wrist {
+            Some(wrist) if self.parallel => {
+                let base = &self.base;
+                let (sb, sw) = std::thread::scope(|s| {
+                    let h = s.spawn(|| wrist.segment(&w.rgb, w.width, w.height));
+                    (base.segment(&b.rgb, b.width, b.height), h.join())
+                });
+                let sw = sw.map_err(|_| {
+                    DeployError::Scene("the wrist segmentation thread panicked".into())
+                })?;
+                Ok([segmented(sb?), segmented(sw?)])
+            }
             Some(wrist) => Ok([
                 segmented(self.base.segment(&b.rgb, b.width, b.height)?),
                 segmented(wrist.segment(&w.rgb, w.width, w.height)?),

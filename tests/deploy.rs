@@ -357,3 +357,24 @@ fn go_home_reaches_the_start_pose_through_the_envelope_at_the_period() {
     assert!(e.to_string().contains("not reached"), "{e}");
     assert_eq!(rig.arm.envelope().stats().refused, 0);
 }
+
+#[test]
+fn per_view_segmenters_agree_on_one_thread_and_two() {
+    let robot = sim_robot(0);
+    let obs = robot.reset(8).unwrap();
+    let classes = docir::segment::sim_export::sim_class_list(&env_config().palette).unwrap();
+    let mut seg_cfg = SegmenterConfig::deploy_small(classes);
+    seg_cfg.input_width = SIZE;
+    seg_cfg.input_height = SIZE;
+    let make = |seed| Segmenter::random(seg_cfg.clone(), seed, &Device::Cpu).unwrap();
+    let mut masks = LearnedMasks::per_view(make(1), make(2));
+    let two = masks.segment([&obs.base, &obs.wrist]).unwrap();
+    masks.set_parallel(false);
+    let one = masks.segment([&obs.base, &obs.wrist]).unwrap();
+    assert_eq!(one, two);
+    // The two views went through different models.
+    let shared = LearnedMasks::shared(make(1))
+        .segment([&obs.base, &obs.wrist])
+        .unwrap();
+    assert_eq!(shared[0], one[0]);
+}
