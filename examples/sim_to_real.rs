@@ -76,6 +76,11 @@ struct Args {
     /// Hardware: the target, by class name or colour (e.g. `red` → `cube_red`).
     #[arg(long)]
     target: Option<String>,
+    /// Threads for candle's kernels (sets RAYON_NUM_THREADS before any work). One each is
+    /// fastest when the two views are segmented side by side: the kernels are small, and
+    /// two pools of two threads on two cores only contend.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Segment the two views one after the other instead of on two threads.
     #[arg(long)]
     serial_segmentation: bool,
@@ -101,6 +106,8 @@ fn real_world(mut cfg: EnvConfig) -> EnvConfig {
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    // Before candle or rayon start any thread pool.
+    std::env::set_var("RAYON_NUM_THREADS", args.threads.max(1).to_string());
     // Ctrl-C ends the current step's wait: the loop holds the arm and stops cleanly.
     ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::Relaxed))?;
     let device = docir::policy::device(&args.device)?;
