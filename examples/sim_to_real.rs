@@ -13,12 +13,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use docir::deploy::{
-    quantile, Controller, EpisodeReport, LearnedMasks, Perception, Rig, Scene, SimScene,
+    quantile, Controller, EpisodeReport, LearnedMasks, Perception, Rig, Scene, SimRig, SimScene,
     StepRecord, TrueMasks,
 };
 use docir::mask::{Disentangler, Grouping, MaskOptions, UnknownIdPolicy};
 use docir::robot::sim::{SimRobot, SimRobotConfig};
-use docir::robot::{Arm, Camera, Clock, Gripper, LimitStrategy, SafeArm, SafetyEnvelope};
+use docir::robot::{Arm, Camera, Clock, Gripper, LimitStrategy};
 use docir::sim::config::DomainRandomisation;
 use docir::sim::{EnvConfig, SimEnv, TargetMode, TaskKind};
 
@@ -157,16 +157,8 @@ fn run_sim(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> R
         },
         args.seed,
     )?;
-    let envelope = SafetyEnvelope::new(robot.envelope_config(LimitStrategy::Clamp))
+    let mut rig = SimRig::simulated(&robot, LimitStrategy::Clamp)
         .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
-    let mut rig = Rig {
-        arm: SafeArm::new(robot.arm(), envelope, robot.clock()),
-        gripper: robot.gripper(),
-        base: robot.base_camera(),
-        wrist: robot.wrist_camera(),
-        max_step_m: robot.max_step_m(),
-        period: None,
-    };
     let mut scene = SimScene::new(robot.clone());
     let mut truth = TrueMasks::new(robot.clone());
     let learned_reports = match learned.as_mut() {
@@ -322,7 +314,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     use docir::hardware::{connect_arm, open_camera, HwGripper};
     use docir::robot::franka::FrankaConfig;
     use docir::robot::robotiq::RobotiqConfig;
-    use docir::robot::StdClock;
+    use docir::robot::{SafeArm, SafetyEnvelope, StdClock};
 
     if args.true_masks {
         bail!(

@@ -452,6 +452,37 @@ pub struct EpisodeReport {
     pub records: Vec<StepRecord>,
 }
 
+/// The rig of a simulated robot: its arm behind its own envelope, its gripper and cameras.
+pub type SimRig = Rig<
+    docir_robot::sim::SimArm,
+    docir_robot::sim::SimClock,
+    docir_robot::sim::SimGripper,
+    docir_robot::sim::SimCamera,
+    docir_robot::sim::SimCamera,
+>;
+
+impl SimRig {
+    /// Wires `robot` into a rig, the envelope from its scene with `strategy`; no pacing
+    /// (simulated time advances per command).
+    ///
+    /// # Errors
+    /// An envelope configuration the scene makes invalid.
+    pub fn simulated(
+        robot: &docir_robot::sim::SimRobot,
+        strategy: docir_robot::LimitStrategy,
+    ) -> Result<Self, docir_robot::SafetyError> {
+        let envelope = docir_robot::SafetyEnvelope::new(robot.envelope_config(strategy))?;
+        Ok(Rig {
+            arm: SafeArm::new(robot.arm(), envelope, robot.clock()),
+            gripper: robot.gripper(),
+            base: robot.base_camera(),
+            wrist: robot.wrist_camera(),
+            max_step_m: robot.max_step_m(),
+            period: None,
+        })
+    }
+}
+
 impl<A, C, G, B, W> Rig<A, C, G, B, W>
 where
     A: Arm,

@@ -4,8 +4,8 @@
 
 use candle_core::Device;
 use docir::deploy::{
-    Controller, DeployError, LearnedMasks, Outcome, Perception, Rig, Scene, Segmented, SimScene,
-    TrueMasks,
+    Controller, DeployError, EpisodeReport, LearnedMasks, Outcome, Perception, Rig, Scene,
+    Segmented, SimRig, SimScene, TrueMasks,
 };
 use docir::mask::IdMap;
 use docir::policy::{ActorCritic, Method, ObsSpec, PolicyConfig};
@@ -40,24 +40,8 @@ fn tiny_controller(objects: usize) -> Controller {
     Controller::new(ActorCritic::new(cfg, &Device::Cpu, 3).unwrap()).unwrap()
 }
 
-fn sim_rig(
-    robot: &SimRobot,
-) -> Rig<
-    docir::robot::sim::SimArm,
-    docir::robot::sim::SimClock,
-    docir::robot::sim::SimGripper,
-    docir::robot::sim::SimCamera,
-    docir::robot::sim::SimCamera,
-> {
-    let envelope = SafetyEnvelope::new(robot.envelope_config(LimitStrategy::Clamp)).unwrap();
-    Rig {
-        arm: SafeArm::new(robot.arm(), envelope, robot.clock()),
-        gripper: robot.gripper(),
-        base: robot.base_camera(),
-        wrist: robot.wrist_camera(),
-        max_step_m: robot.max_step_m(),
-        period: None,
-    }
+fn sim_rig(robot: &SimRobot) -> SimRig {
+    SimRig::simulated(robot, LimitStrategy::Clamp).unwrap()
 }
 
 fn sim_robot(latency: usize) -> SimRobot {
@@ -195,6 +179,22 @@ fn mock_rig(
     }
 }
 
+/// One 10-step episode of a tiny policy on the mock rig, the target seen everywhere.
+fn mock_episode(
+    rig: &mut Rig<MockArm, ManualClock, MockGripper, MockCamera, MockCamera>,
+) -> EpisodeReport {
+    rig.episode(
+        &mut FixedScene,
+        &mut AllTarget,
+        &mut tiny_controller(1),
+        0,
+        10,
+        false,
+        &|| false,
+    )
+    .unwrap()
+}
+
 #[test]
 fn a_dropped_frame_holds_the_arm_and_fails_the_episode() {
     let mut arm = MockArm::new(&[ArmTransaction::hold()]);
@@ -205,18 +205,7 @@ fn a_dropped_frame_holds_the_arm_and_fails_the_episode() {
     );
     let mut wrist = MockCamera::new((SIZE as u32, SIZE as u32), &[]);
     let mut rig = mock_rig(&arm, &gripper, &base, &wrist);
-    let mut controller = tiny_controller(1);
-    let r = rig
-        .episode(
-            &mut FixedScene,
-            &mut AllTarget,
-            &mut controller,
-            0,
-            10,
-            false,
-            &|| false,
-        )
-        .unwrap();
+    let r = mock_episode(&mut rig);
     assert!(!r.success);
     assert_eq!(r.steps, 0);
     let fault = r.fault.unwrap();
@@ -239,18 +228,7 @@ fn a_driver_error_holds_the_arm_and_fails_the_episode() {
     let mut base = MockCamera::new((SIZE as u32, SIZE as u32), &[frame(0)]);
     let mut wrist = MockCamera::new((SIZE as u32, SIZE as u32), &[frame(0)]);
     let mut rig = mock_rig(&arm, &gripper, &base, &wrist);
-    let mut controller = tiny_controller(1);
-    let r = rig
-        .episode(
-            &mut FixedScene,
-            &mut AllTarget,
-            &mut controller,
-            0,
-            10,
-            false,
-            &|| false,
-        )
-        .unwrap();
+    let r = mock_episode(&mut rig);
     assert!(!r.success);
     let fault = r.fault.unwrap();
     assert!(fault.to_lowercase().contains("disconnected"), "{fault}");

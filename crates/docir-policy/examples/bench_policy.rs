@@ -486,22 +486,9 @@ fn main() -> Result<()> {
                 format!("{prefix}update_samples_per_s"),
                 round(r.update).into(),
             );
-            obj.insert(
-                format!("{prefix}infer_reps"),
-                r.infer_reps
-                    .iter()
-                    .map(|&x| round(x))
-                    .collect::<Vec<_>>()
-                    .into(),
-            );
-            obj.insert(
-                format!("{prefix}update_reps"),
-                r.update_reps
-                    .iter()
-                    .map(|&x| round(x))
-                    .collect::<Vec<_>>()
-                    .into(),
-            );
+            let reps = |v: &[f64]| v.iter().map(|&x| round(x)).collect::<Vec<_>>();
+            obj.insert(format!("{prefix}infer_reps"), reps(&r.infer_reps).into());
+            obj.insert(format!("{prefix}update_reps"), reps(&r.update_reps).into());
             obj.insert(format!("{prefix}params"), r.params.into());
             obj.insert(format!("{prefix}encoder_params"), r.enc_params.into());
             obj.insert(

@@ -30,14 +30,13 @@ impl Conv3 {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `idx` is [`im2col_index`] of `x`'s batch and size (shared by every layer of a pass).
+    fn forward(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
         let (out, inp, _, _) = self.w.dims4()?;
         let p = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
         let rows = p.reshape((b * (h + 2) * (w + 2), c))?;
-        let cols = rows
-            .index_select(&im2col_index(b, h, w, x.device())?, 0)?
-            .reshape((b * h * w, 9 * c))?;
+        let cols = rows.index_select(idx, 0)?.reshape((b * h * w, 9 * c))?;
         // Column order (ky, kx, in): weight (out, in, ky, kx) -> (ky, kx, in, out).
         let wm = self.w.permute((2, 3, 1, 0))?.reshape((9 * inp, out))?;
         let y = cols.matmul(&wm)?.broadcast_add(&self.b)?;
@@ -134,9 +133,13 @@ impl Decoder {
         let up_f = upsample_nhwc(&f, &rm, &cm)?;
         let up_pl = upsample_nhwc(&pl, &rm, &cm)?;
         let img = image.permute((0, 2, 3, 1))?.contiguous()?;
-        let s = self.stem1.forward(&img)?.relu()?;
-        let s = self.stem2.forward(&s)?.relu()?;
-        let x = self.fuse.forward(&Tensor::cat(&[&up_f, &s], 3)?)?.relu()?;
+        let idx = im2col_index(img.dim(0)?, h, w, dev)?;
+        let s = self.stem1.forward(&img, &idx)?.relu()?;
+        let s = self.stem2.forward(&s, &idx)?.relu()?;
+        let x = self
+            .fuse
+            .forward(&Tensor::cat(&[&up_f, &s], 3)?, &idx)?
+            .relu()?;
         Ok((conv1x1(&x, &self.cls_w, &self.cls_b)? + up_pl)?)
     }
 }
@@ -157,7 +160,12 @@ mod tests {
         let c = Conv3::new(&map, "c", inp, out).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, inp, h, w), &dev).unwrap();
         let nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
-        let ours = c.forward(&nhwc).unwrap().permute((0, 3, 1, 2)).unwrap();
+        let idx = im2col_index(2, h, w, &dev).unwrap();
+        let ours = c
+            .forward(&nhwc, &idx)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
         let reference = x
             .conv2d(&wt, 1, 1, 1, 1)
             .unwrap()
@@ -187,7 +195,12 @@ mod grad_tests {
             b: b.as_tensor().clone(),
         };
         let nhwc = x.as_tensor().permute((0, 2, 3, 1)).unwrap();
-        let ours = c.forward(&nhwc).unwrap().permute((0, 3, 1, 2)).unwrap();
+        let idx = im2col_index(2, h, w, &dev).unwrap();
+        let ours = c
+            .forward(&nhwc, &idx)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap();
         let g1 = (ours * &probe)
             .unwrap()
             .sum_all()

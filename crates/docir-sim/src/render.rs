@@ -1168,18 +1168,21 @@ mod tests {
         [base, wrist]
     }
 
-    #[test]
-    fn tabletop_views_show_robot_objects_and_table() {
-        let (meshes, spec, tcp) = tabletop();
-        let items: Vec<DrawItem<'_>> = spec
-            .iter()
+    fn draw_items<'a>(meshes: &'a [TriMesh], spec: &[ItemSpec]) -> Vec<DrawItem<'a>> {
+        spec.iter()
             .map(|&(m, pose, color, id)| DrawItem {
                 mesh: &meshes[m],
                 pose,
                 color,
                 id,
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn tabletop_views_show_robot_objects_and_table() {
+        let (meshes, spec, tcp) = tabletop();
+        let items = draw_items(&meshes, &spec);
         for cam in tabletop_cameras(64, 64, &tcp) {
             let (_, seg) = render(&cam, &items);
             let count = |f: &dyn Fn(u16) -> bool| seg.iter().filter(|&&s| f(s)).count();
@@ -1205,15 +1208,7 @@ mod tests {
     #[ignore]
     fn render_timing() {
         let (meshes, spec, tcp) = tabletop();
-        let all: Vec<DrawItem<'_>> = spec
-            .iter()
-            .map(|&(m, pose, color, id)| DrawItem {
-                mesh: &meshes[m],
-                pose,
-                color,
-                id,
-            })
-            .collect();
+        let all = draw_items(&meshes, &spec);
         let groups: [(&str, Vec<DrawItem<'_>>); 4] = [
             ("all", all.clone()),
             ("table", all.iter().filter(|i| i.id == 1).copied().collect()),
