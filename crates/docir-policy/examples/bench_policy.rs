@@ -63,6 +63,16 @@ struct Args {
     /// Only time each convolution layer of the encoders, then exit.
     #[arg(long)]
     convs_only: bool,
+    /// Run the encoders' convolutions as im2col + gemm instead of the direct kernel (with
+    /// --convs-only: time only im2col + gemm).
+    #[arg(long)]
+    gemm: bool,
+    /// Time only inference (`infer`) or only the update (`update`); the other reads 0.
+    #[arg(long)]
+    only: Option<String>,
+    /// With --convs-only: time only the direct kernel.
+    #[arg(long)]
+    direct: bool,
 }
 
 struct Net {
@@ -282,8 +292,10 @@ fn ms(n: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> Result<f64> {
     Ok(median(t))
 }
 
-/// Per-layer forward and forward+backward times of the encoder's convolutions on `n` images.
-fn profile_convs(cfg: &EncoderConfig, n: usize) -> Result<()> {
+/// Per-layer forward and forward+backward times of the encoder's convolutions on `n` images,
+/// for the direct channels-last kernel and for im2col + gemm.
+fn profile_convs(cfg: &EncoderConfig, n: usize, backends: [bool; 2]) -> Result<()> {
+    use docir_policy::conv::direct::{conv2d_nhwc, ActLayout};
     use docir_policy::conv::{conv2d, tune_allocator, ConvSpec};
     tune_allocator();
     let dev = &Device::Cpu;
@@ -291,6 +303,8 @@ fn profile_convs(cfg: &EncoderConfig, n: usize) -> Result<()> {
     for (i, l) in cfg.kind.layers().iter().enumerate() {
         let x = Tensor::rand(0f32, 1.0, (n, c, h, h), dev)?;
         let xv = Var::from_tensor(&x)?;
+        let x_hwc = x.permute((0, 2, 3, 1))?.contiguous()?;
+        let xv_hwc = Var::from_tensor(&x_hwc)?;
         let w = Var::from_tensor(
             &(Tensor::randn(0f32, 0.05, (l.out_channels, c, l.kernel, l.kernel), dev)?),
         )?;
@@ -299,23 +313,43 @@ fn profile_convs(cfg: &EncoderConfig, n: usize) -> Result<()> {
             input_grad: i > 0,
             ..ConvSpec::new(l.stride)
         };
-        let input = if i > 0 { xv.as_tensor() } else { &x };
-        let y = conv2d(input, &w, Some(&b), spec)?;
-        let probe = Tensor::randn(0f32, 1.0, y.dims(), dev)?;
-        let fwd = ms(5, || conv2d(input, &w, Some(&b), spec).map(|_| ()))?;
-        let fb = ms(5, || {
-            let y = conv2d(input, &w, Some(&b), spec)?;
-            (y * &probe)?.sum_all()?.backward().map(|_| ())
-        })?;
         let oh = (h - l.kernel) / l.stride + 1;
         let gflop = 2.0 * (n * oh * oh * l.out_channels * c * l.kernel * l.kernel) as f64 / 1e9;
         let passes = if i > 0 { 3.0 } else { 2.0 };
-        println!(
-            "  conv{i} {c}->{} k{} s{} on {n}x{h}²: fwd {fwd:.1} ms ({:.0} GFLOP/s), fwd+bwd {fb:.1} ms ({:.0} GFLOP/s)",
-            l.out_channels, l.kernel, l.stride,
-            gflop / fwd * 1e3,
-            passes * gflop / fb * 1e3
-        );
+        let probe = Tensor::randn(0f32, 1.0, (n, l.out_channels, oh, oh), dev)?;
+        let probe_hwc = probe.permute((0, 2, 3, 1))?.contiguous()?;
+        let gemm_in = if i > 0 { xv.as_tensor() } else { &x };
+        let (direct_in, layout) = if i > 0 {
+            (xv_hwc.as_tensor(), ActLayout::Nhwc)
+        } else {
+            (&x, ActLayout::Nchw)
+        };
+        let gemm_fwd = || conv2d(gemm_in, &w, Some(&b), spec);
+        let direct_fwd = || conv2d_nhwc(direct_in, layout, &w, Some(&b), spec);
+        for ((name, fwd, probe), _) in [
+            (
+                "direct",
+                &direct_fwd as &dyn Fn() -> candle_core::Result<Tensor>,
+                &probe_hwc,
+            ),
+            ("gemm", &gemm_fwd, &probe),
+        ]
+        .into_iter()
+        .zip(backends)
+        .filter(|(_, on)| *on)
+        {
+            let f = ms(5, || fwd().map(|_| ()))?;
+            let fb = ms(5, || (fwd()? * probe)?.sum_all()?.backward().map(|_| ()))?;
+            println!(
+                "  conv{i} {c}->{} k{} s{} on {n}x{h}² {name:>6}: fwd {f:.1} ms ({:.0} GFLOP/s), \
+                 fwd+bwd {fb:.1} ms ({:.0} GFLOP/s)",
+                l.out_channels,
+                l.kernel,
+                l.stride,
+                gflop / f * 1e3,
+                passes * gflop / fb * 1e3
+            );
+        }
         c = l.out_channels;
         h = oh;
     }
@@ -360,12 +394,21 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
     let mut opt = AdamW::new(vars.clone(), AdamWConfig::default())?;
 
     let bi = batch(args.infer_batch, args.size)?;
-    let (infer, infer_reps) = timed(args, args.infer_batch, || infer_step(&net, &bi))?;
+    let skip = |what: &str| args.only.as_deref().is_some_and(|o| o != what);
+    let (infer, infer_reps) = if skip("infer") {
+        (0.0, Vec::new())
+    } else {
+        timed(args, args.infer_batch, || infer_step(&net, &bi))?
+    };
     let bu = batch(args.train_batch, args.size)?;
-    let (update, update_reps) = timed(args, args.train_batch, || update_step(&net, &mut opt, &bu))?;
+    let (update, update_reps) = if skip("update") {
+        (0.0, Vec::new())
+    } else {
+        timed(args, args.train_batch, || update_step(&net, &mut opt, &bu))?
+    };
 
     if args.profile {
-        profile_convs(&cfg, args.train_batch * GROUPS)?;
+        profile_convs(&cfg, args.train_batch * GROUPS, [!args.gemm, !args.direct])?;
         let x = &bu.views[0];
         let enc_fwd = ms(5, || net.enc[0].forward(x).map(|_| ()))?;
         let fwd = ms(5, || ppo_loss(&net, &bu).map(|_| ()))?;
@@ -385,6 +428,15 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
         let legacy_step = ms(5, || candle_nn::Optimizer::step(&mut stock, &grads))?;
         let xi = &bi.views[0];
         let enc_fwd_infer = ms(5, || net.enc[0].forward(xi).map(|_| ()))?;
+        let infer_ms = ms(5, || infer_step(&net, &bi))?;
+        let net_fwd_infer = ms(5, || {
+            net.forward([&bi.views[0], &bi.views[1]], &bi.state)
+                .map(|_| ())
+        })?;
+        println!(
+            "profile {kind:?} (ms): inference step {infer_ms:.1}, its network forward \
+             {net_fwd_infer:.1}"
+        );
         println!(
             "profile {kind:?} (ms): encoder fwd one view of the minibatch {enc_fwd:.1}, \
              of the inference batch {enc_fwd_infer:.1}; loss fwd {fwd:.1}; fwd+bwd {fwd_bwd:.1}; \
@@ -409,6 +461,7 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
 
 fn main() -> Result<()> {
     let args = Args::parse();
+    docir_policy::conv::set_direct(!args.gemm);
     let kinds: Vec<EncoderKind> = match (&args.encoder, args.reference_only) {
         (_, true) => vec![EncoderKind::NatureCnn],
         (Some(e), _) => match e.as_str() {
@@ -434,7 +487,7 @@ fn main() -> Result<()> {
                 },
             };
             println!("{kind:?}");
-            profile_convs(&cfg, args.train_batch * GROUPS)?;
+            profile_convs(&cfg, args.train_batch * GROUPS, [!args.gemm, !args.direct])?;
         }
         return Ok(());
     }

@@ -14,6 +14,8 @@
 // it, with extents checked against the slices right before each call.
 #![allow(unsafe_code)]
 
+pub mod direct;
+
 use candle_core::{
     bail, CpuStorage, CustomOp3, DType, Layout, Module, Result, Shape, Storage, Tensor,
 };
@@ -91,6 +93,20 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, spec: ConvSpec) -> Res
     };
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &b, FusedConv2d { spec })
+}
+
+static DIRECT: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(true);
+
+/// Whether [`crate::encoder::Encoder`] runs its convolutions through the direct channels-last
+/// kernel ([`direct::conv2d_nhwc`], the default on CPU) rather than im2col + gemm ([`conv2d`]).
+pub fn direct_enabled() -> bool {
+    DIRECT.load(core::sync::atomic::Ordering::Relaxed)
+}
+
+/// Chooses the encoders' CPU convolution, process-wide (for benchmarks and comparisons):
+/// `true` the direct kernel, `false` im2col + gemm. Both give the same result up to rounding.
+pub fn set_direct(on: bool) {
+    DIRECT.store(on, core::sync::atomic::Ordering::Relaxed);
 }
 
 /// Keeps glibc from returning every large freed block to the kernel.

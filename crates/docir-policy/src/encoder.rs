@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use crate::conv::direct::{conv2d_nhwc, ActLayout};
 use crate::conv::{out_size, Conv2d, ConvSpec};
 
 /// Which convolution stack an [`Encoder`] uses.
@@ -242,6 +243,18 @@ impl Module for Encoder {
                 cfg.height,
                 cfg.width
             );
+        }
+        if crate::conv::direct_enabled() && xs.device().is_cpu() && xs.dtype() == DType::F32 {
+            // Channels-last between the layers: the direct kernel's natural output.
+            let mut x = xs.clone();
+            let mut layout = ActLayout::Nchw;
+            for conv in &self.convs {
+                x = conv2d_nhwc(&x, layout, &conv.weight, conv.bias.as_ref(), conv.spec)?;
+                layout = ActLayout::Nhwc;
+            }
+            // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
+            let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
+            return self.fc.forward(&x)?.relu();
         }
         let mut x = xs.clone();
         for conv in &self.convs {

@@ -1,0 +1,923 @@
+//! Direct (implicit-im2col) convolution with channels-last outputs.
+//!
+//! im2col + gemm copies each receptive field out (3.5× the image for NatureCNN's first layer)
+//! and then packs it again inside gemm; at these small channel counts the copies cost as much
+//! as the arithmetic. Here one register-blocked kernel reads the receptive fields in place:
+//! a tile of `R` output rows × `V` 16-float vectors is accumulated as
+//!
+//! `acc[r][v] += a[rows[r] + steps[t]] · b[t·b_stride + 16v ..]` for every step `t`,
+//!
+//! with `a` broadcast from memory and `b` loaded as vectors. With the output channels-last
+//! (NHWC) the same kernel computes all three products of a convolution:
+//! - forward: rows = positions (their window's corner), steps = taps, b = packed weight `[K, O]`;
+//! - weight gradient: rows = taps, steps = positions, b = output gradient `[P, O]`;
+//! - input gradient: rows = positions, steps = output channels, b = weight `[O, K]`, each tile
+//!   added onto the input-gradient rows its window covers (one kernel row of taps at a time).
+//!
+//! The kernel is AVX-512 where the CPU has it (detected at run time) and plain Rust, which the
+//! compiler vectorises for the baseline target, elsewhere.
+// The AVX-512 kernel works on raw pointers: `tiles` checks every extent against its slice
+// before the first call.
+#![allow(unsafe_code)]
+
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use rayon::prelude::*;
+
+use super::{ConvSpec, Geom};
+
+/// Memory order of a 4-d activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActLayout {
+    /// `[N, C, H, W]` (candle's and PyTorch's default; the encoders' image input).
+    Nchw,
+    /// `[N, H, W, C]` (channels last; what [`conv2d_nhwc`] returns).
+    Nhwc,
+}
+
+/// Floats per vector of the kernel.
+const LANES: usize = 16;
+
+/// Output positions per weight-gradient pass (see [`Plan::backward`]).
+const DW_POSITIONS: usize = 256;
+
+/// What the kernel does with a finished tile.
+#[derive(Clone, Copy)]
+struct Epilogue<'a> {
+    /// Added per output column (length: the tile's vectors × 16).
+    bias: Option<&'a [f32]>,
+    relu: bool,
+    /// Add onto the output instead of overwriting it.
+    accumulate: bool,
+}
+
+/// Rows of the kernel's tile for `v` vectors: as many accumulators as the 32 vector registers
+/// leave room for, and no more rows than general registers can point at (one per row; beyond
+/// ten they spill and every step reloads them).
+const fn tile_rows(v: usize) -> usize {
+    match v {
+        1 | 2 => 10,
+        3 => 8,
+        _ => 6,
+    }
+}
+
+/// Portable kernel: same contract as [`avx512::micro`], bounds-checked.
+#[allow(clippy::too_many_arguments)]
+fn micro_portable<const R: usize, const V: usize>(
+    a: &[f32],
+    rows: &[usize; R],
+    steps: &[usize],
+    b: &[f32],
+    b_stride: usize,
+    out: &mut [f32],
+    rows_out: &[usize; R],
+    nr: usize,
+    epi: Epilogue<'_>,
+) {
+    let mut acc = [[[0f32; LANES]; V]; R];
+    for (t, &s) in steps.iter().enumerate() {
+        let brow = &b[t * b_stride..t * b_stride + V * LANES];
+        for (r, acc_r) in acc.iter_mut().enumerate() {
+            let x = a[rows[r] + s];
+            for (v, acc_rv) in acc_r.iter_mut().enumerate() {
+                for (l, acc_l) in acc_rv.iter_mut().enumerate() {
+                    *acc_l += x * brow[v * LANES + l];
+                }
+            }
+        }
+    }
+    for r in 0..nr {
+        let o = &mut out[rows_out[r]..rows_out[r] + V * LANES];
+        for (i, (dst, &val)) in o.iter_mut().zip(acc[r].as_flattened()).enumerate() {
+            let mut y = val + epi.bias.map_or(0.0, |b| b[i]);
+            if epi.accumulate {
+                y += *dst;
+            }
+            *dst = if epi.relu { y.max(0.0) } else { y };
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Epilogue, LANES};
+    use core::arch::x86_64::*;
+
+    /// `acc[r][v] = Σ_t a[rows[r] + steps[t]] · b[t·b_stride + 16v .. +16]`, then for the
+    /// first `nr` rows `out[rows_out[r] + 16v ..] = act((out +) acc + bias)`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; every `a`, `b` and `out` offset named above (for `r < R`,
+    /// `t < steps.len()`, `v < V`) lies inside the allocation its pointer points into; `out`
+    /// aliases neither `a` nor `b`.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn micro<const R: usize, const V: usize>(
+        a: *const f32,
+        rows: &[usize; R],
+        steps: &[usize],
+        b: *const f32,
+        b_stride: usize,
+        out: *mut f32,
+        rows_out: &[usize; R],
+        nr: usize,
+        epi: Epilogue<'_>,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        let ar: [*const f32; R] = core::array::from_fn(|r| a.wrapping_add(rows[r]));
+        let mut bp = b;
+        for &s in steps {
+            // SAFETY (all loads): in bounds by the function's contract.
+            let bv: [__m512; V] =
+                core::array::from_fn(|v| unsafe { _mm512_loadu_ps(bp.add(v * LANES)) });
+            for r in 0..R {
+                let x = unsafe { _mm512_set1_ps(*ar[r].add(s)) };
+                for v in 0..V {
+                    acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
+                }
+            }
+            bp = bp.wrapping_add(b_stride);
+        }
+        let zero = _mm512_setzero_ps();
+        for r in 0..nr.min(R) {
+            for v in 0..V {
+                // SAFETY: in bounds by the contract; bias has V·16 elements when present.
+                unsafe {
+                    let o = out.add(rows_out[r] + v * LANES);
+                    let mut y = acc[r][v];
+                    if let Some(bias) = epi.bias {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(bias.as_ptr().add(v * LANES)));
+                    }
+                    if epi.accumulate {
+                        y = _mm512_add_ps(y, _mm512_loadu_ps(o));
+                    }
+                    if epi.relu {
+                        y = _mm512_max_ps(y, zero);
+                    }
+                    _mm512_storeu_ps(o, y);
+                }
+            }
+        }
+    }
+}
+
+/// Whether the AVX-512 kernel runs on this CPU.
+pub fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Offsets into `a` with their maximum (kept so bounds are checked once per call).
+#[derive(Clone, Debug, Default)]
+struct Table {
+    idx: Vec<usize>,
+    max: usize,
+}
+
+impl Table {
+    fn new(idx: Vec<usize>) -> Self {
+        let max = idx.iter().copied().max().unwrap_or(0);
+        Self { idx, max }
+    }
+}
+
+/// For `i < rows_a.len()` and each of the `vecs` vectors `v`:
+/// `out[rows_out[i] + 16v ..] = epi(Σ_t a[rows_a[i] + steps[t]] · b[t·b_stride + 16v ..])`,
+/// tiled over rows and over groups of up to four vectors. Panics if an extent does not fit
+/// its slice (a bug in the caller, checked before any unsafe access).
+#[allow(clippy::too_many_arguments)]
+fn tiles(
+    a: &[f32],
+    rows_a: &[usize],
+    steps: &Table,
+    b: &[f32],
+    b_stride: usize,
+    vecs: usize,
+    out: &mut [f32],
+    rows_out: &[usize],
+    epi: Epilogue<'_>,
+    fast: bool,
+) {
+    assert_eq!(
+        rows_a.len(),
+        rows_out.len(),
+        "conv kernel: row tables differ"
+    );
+    if rows_a.is_empty() || vecs == 0 {
+        return;
+    }
+    let ra = rows_a.iter().copied().max().unwrap_or(0);
+    let ro = rows_out.iter().copied().max().unwrap_or(0);
+    if !steps.idx.is_empty() {
+        assert!(ra + steps.max < a.len(), "conv kernel: a too small");
+        assert!(
+            (steps.idx.len() - 1) * b_stride + vecs * LANES <= b.len(),
+            "conv kernel: b too small"
+        );
+    }
+    assert!(ro + vecs * LANES <= out.len(), "conv kernel: out too small");
+    if let Some(bias) = epi.bias {
+        assert!(bias.len() >= vecs * LANES, "conv kernel: bias too small");
+    }
+    let mut v0 = 0;
+    while v0 < vecs {
+        let vg = (vecs - v0).min(4);
+        let e = Epilogue {
+            bias: epi.bias.map(|b| &b[v0 * LANES..]),
+            ..epi
+        };
+        match vg {
+            1 => group::<{ tile_rows(1) }, 1>(
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+            ),
+            2 => group::<{ tile_rows(2) }, 2>(
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+            ),
+            3 => group::<{ tile_rows(3) }, 3>(
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+            ),
+            _ => group::<{ tile_rows(4) }, 4>(
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+            ),
+        }
+        v0 += vg;
+    }
+}
+
+/// One group of `V` vectors starting at vector `v0`, all row tiles. Extents checked by
+/// [`tiles`].
+#[allow(clippy::too_many_arguments)]
+fn group<const R: usize, const V: usize>(
+    a: &[f32],
+    rows_a: &[usize],
+    steps: &Table,
+    b: &[f32],
+    b_stride: usize,
+    v0: usize,
+    out: &mut [f32],
+    rows_out: &[usize],
+    epi: Epilogue<'_>,
+    fast: bool,
+) {
+    let col = v0 * LANES;
+    // Steps in chunks whose rows of `b` (16 KiB) stay in L1 while every row tile passes over
+    // them; partial sums go through `out`, the bias on the first chunk, ReLU on the last.
+    let kc = (4096 / (V * LANES)).max(1);
+    let n_steps = steps.idx.len();
+    if n_steps <= kc {
+        let bp = b.get(col..).unwrap_or(&[]);
+        tile_rows_pass::<R, V>(
+            a, rows_a, &steps.idx, bp, b_stride, out, rows_out, col, epi, fast,
+        );
+        return;
+    }
+    for (ci, chunk) in steps.idx.chunks(kc).enumerate() {
+        let first = ci == 0;
+        let last = (ci + 1) * kc >= n_steps;
+        let e = Epilogue {
+            bias: if first { epi.bias } else { None },
+            accumulate: epi.accumulate || !first,
+            relu: epi.relu && last,
+        };
+        let bp = &b[col + ci * kc * b_stride..];
+        tile_rows_pass::<R, V>(a, rows_a, chunk, bp, b_stride, out, rows_out, col, e, fast);
+    }
+}
+
+/// All row tiles of one vector group over `steps`, `b` starting at the group's first step
+/// and column, the output at column `col` of each of `rows_out`'s rows. Extents checked by
+/// [`tiles`].
+#[allow(clippy::too_many_arguments)]
+fn tile_rows_pass<const R: usize, const V: usize>(
+    a: &[f32],
+    rows_a: &[usize],
+    steps: &[usize],
+    b: &[f32],
+    b_stride: usize,
+    out: &mut [f32],
+    rows_out: &[usize],
+    col: usize,
+    epi: Epilogue<'_>,
+    fast: bool,
+) {
+    for (ta, to) in rows_a.chunks(R).zip(rows_out.chunks(R)) {
+        let nr = ta.len();
+        // Short tiles repeat their last row; only the first `nr` are stored.
+        let ra: [usize; R] = core::array::from_fn(|r| ta[r.min(nr - 1)]);
+        let ro: [usize; R] = core::array::from_fn(|r| to[r.min(nr - 1)] + col);
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            // SAFETY: `fast` is only set when AVX-512F is present ([`has_avx512`]); `tiles`
+            // checked that every a/b/out offset the kernel forms is inside its slice (`b`
+            // here starts at step t0 and column `col`: (T-1-t0)·b_stride + 16V ≤ b.len());
+            // `out` is a distinct mutable borrow.
+            unsafe {
+                avx512::micro::<R, V>(
+                    a.as_ptr(),
+                    &ra,
+                    steps,
+                    b.as_ptr(),
+                    b_stride,
+                    out.as_mut_ptr(),
+                    &ro,
+                    nr,
+                    epi,
+                );
+            }
+            continue;
+        }
+        let _ = fast;
+        micro_portable::<R, V>(a, &ra, steps, b, b_stride, out, &ro, nr, epi);
+    }
+}
+
+/// Sizes of a channels-last convolution and the offset tables of its windows.
+#[derive(Clone, Debug)]
+struct Plan {
+    g: Geom,
+    input: ActLayout,
+    /// Offset of each tap (in the packed weight's `k` order) from its window's corner.
+    taps: Table,
+    /// Offset of each output position's window corner within one image.
+    corners: Vec<usize>,
+    fast: bool,
+}
+
+impl Plan {
+    fn new(x: &[usize], input: ActLayout, w: &[usize], spec: ConvSpec, fast: bool) -> Result<Self> {
+        let nchw = match (input, x) {
+            (ActLayout::Nchw, _) => x.to_vec(),
+            (ActLayout::Nhwc, &[n, h, wd, c]) => vec![n, c, h, wd],
+            (ActLayout::Nhwc, _) => bail!("conv2d_nhwc: expected a 4-d input, got {x:?}"),
+        };
+        let g = Geom::new(&nchw, w, spec)?;
+        if g.pad != 0 {
+            bail!("conv2d_nhwc: the direct kernel takes no padding");
+        }
+        let (c, h, wd) = (g.c, g.h, g.w);
+        let mut taps = Vec::with_capacity(g.k());
+        let mut corners = Vec::with_capacity(g.p());
+        match input {
+            ActLayout::Nchw => {
+                for ci in 0..c {
+                    for ky in 0..g.kh {
+                        for kx in 0..g.kw {
+                            taps.push((ci * h + ky) * wd + kx);
+                        }
+                    }
+                }
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        corners.push(oy * g.stride * wd + ox * g.stride);
+                    }
+                }
+            }
+            ActLayout::Nhwc => {
+                for ky in 0..g.kh {
+                    for kx in 0..g.kw {
+                        for ci in 0..c {
+                            taps.push((ky * wd + kx) * c + ci);
+                        }
+                    }
+                }
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        corners.push((oy * g.stride * wd + ox * g.stride) * c);
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            g,
+            input,
+            taps: Table::new(taps),
+            corners,
+            fast,
+        })
+    }
+
+    /// Images per parallel block: at most 2,048 output positions and 512 KiB of input (both
+    /// stay in L2 while every tile passes over them), and at least two blocks per thread.
+    fn block(&self) -> usize {
+        let g = &self.g;
+        let by_cache = (2048 / g.p().max(1)).min((128 * 1024) / g.img().max(1));
+        let by_threads = g.n.div_ceil(2 * rayon::current_num_threads());
+        by_cache.min(by_threads).clamp(1, g.n.max(1))
+    }
+
+    /// Window corners of `nb` consecutive images, relative to the first.
+    fn corners_of(&self, nb: usize) -> Vec<usize> {
+        let img = self.g.img();
+        (0..nb)
+            .flat_map(|i| self.corners.iter().map(move |c| i * img + c))
+            .collect()
+    }
+
+    /// Weight `[O, C, KH, KW]` → `[K, O]` with `k` in the taps' order.
+    fn pack_k_major(&self, w: &[f32]) -> Vec<f32> {
+        let (o, k) = (self.g.o, self.g.k());
+        let mut p = vec![0f32; k * o];
+        for oc in 0..o {
+            for (ki, kk) in self.k_order().enumerate() {
+                p[ki * o + oc] = w[oc * k + kk];
+            }
+        }
+        p
+    }
+
+    /// Weight `[O, C, KH, KW]` → `[O, K]` with `k` in the taps' order.
+    fn pack_o_major(&self, w: &[f32]) -> Vec<f32> {
+        let (o, k) = (self.g.o, self.g.k());
+        let mut p = vec![0f32; k * o];
+        for oc in 0..o {
+            for (ki, kk) in self.k_order().enumerate() {
+                p[oc * k + ki] = w[oc * k + kk];
+            }
+        }
+        p
+    }
+
+    /// For each packed `k`, its index in the OIHW weight's `(c, ky, kx)` order.
+    fn k_order(&self) -> impl Iterator<Item = usize> + '_ {
+        let g = &self.g;
+        let (c, kh, kw) = (g.c, g.kh, g.kw);
+        let nhwc = self.input == ActLayout::Nhwc;
+        (0..g.k()).map(move |ki| {
+            if nhwc {
+                let (tap, ci) = (ki / c, ki % c);
+                let (ky, kx) = (tap / kw, tap % kw);
+                (ci * kh + ky) * kw + kx
+            } else {
+                ki
+            }
+        })
+    }
+
+    fn forward(&self, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+        let g = &self.g;
+        let (o, p) = (g.o, g.p());
+        let wp = self.pack_k_major(w);
+        let mut out = vec![0f32; g.n * p * o];
+        let bsz = self.block();
+        let epi = Epilogue {
+            bias: Some(bias),
+            relu,
+            accumulate: false,
+        };
+        out.par_chunks_mut(bsz * p * o)
+            .enumerate()
+            .for_each(|(bi, out_b)| {
+                let nb = out_b.len() / (p * o);
+                let xb = &x[bi * bsz * g.img()..(bi * bsz + nb) * g.img()];
+                let rows_a = self.corners_of(nb);
+                let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
+                tiles(
+                    xb,
+                    &rows_a,
+                    &self.taps,
+                    &wp,
+                    o,
+                    o / LANES,
+                    out_b,
+                    &rows_out,
+                    epi,
+                    self.fast,
+                );
+            });
+        out
+    }
+
+    /// (dx if asked, dW `[O, C, KH, KW]`, db) from the output gradient `gm` (ReLU mask applied).
+    fn backward(
+        &self,
+        x: &[f32],
+        w: &[f32],
+        gm: &[f32],
+        input_grad: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+        let g = &self.g;
+        let (o, p, k) = (g.o, g.p(), g.k());
+        let bsz = self.block();
+        let n_blocks = g.n.div_ceil(bsz);
+        let wq = input_grad.then(|| self.pack_o_major(w));
+        let mut dx = input_grad.then(|| vec![0f32; g.n * g.img()]);
+        let tap_rows: Vec<usize> = self.taps.idx.clone();
+        let dw_rows: Vec<usize> = (0..k).map(|i| i * o).collect();
+        let chan_steps = Table::new((0..o).collect());
+        let acc_epi = Epilogue {
+            bias: None,
+            relu: false,
+            accumulate: true,
+        };
+        // Per-block partial sums of dWp [K, O] and db, reduced below.
+        let work = |bi: usize, dxb: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
+            let i0 = bi * bsz;
+            let nb = bsz.min(g.n - i0);
+            let xb = &x[i0 * g.img()..(i0 + nb) * g.img()];
+            let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
+            let corners = self.corners_of(nb);
+            let mut dwp = vec![0f32; k * o];
+            // Every tile of taps streams the positions' inputs and gradients: a few hundred
+            // positions at a time keep both in L2.
+            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
+                let p0 = pi * DW_POSITIONS;
+                tiles(
+                    xb,
+                    &tap_rows,
+                    &Table::new(cs.to_vec()),
+                    &gb[p0 * o..],
+                    o,
+                    o / LANES,
+                    &mut dwp,
+                    &dw_rows,
+                    acc_epi,
+                    self.fast,
+                );
+            }
+            let mut db = vec![0f32; o];
+            for row in gb.chunks_exact(o) {
+                for (d, v) in db.iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
+            if let (Some(dxb), Some(wq)) = (dxb, wq.as_ref()) {
+                // One kernel row of taps (KW·C contiguous floats in NHWC) at a time.
+                let span = g.kw * g.c;
+                let rows_a: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
+                for ky in 0..g.kh {
+                    let rows_out: Vec<usize> = corners.iter().map(|c| c + ky * g.w * g.c).collect();
+                    tiles(
+                        gb,
+                        &rows_a,
+                        &chan_steps,
+                        &wq[ky * span..],
+                        k,
+                        span / LANES,
+                        dxb,
+                        &rows_out,
+                        acc_epi,
+                        self.fast,
+                    );
+                }
+            }
+            (dwp, db)
+        };
+        let sum = |mut a: (Vec<f32>, Vec<f32>), b: (Vec<f32>, Vec<f32>)| {
+            a.0.iter_mut().zip(&b.0).for_each(|(x, y)| *x += y);
+            a.1.iter_mut().zip(&b.1).for_each(|(x, y)| *x += y);
+            a
+        };
+        let zero = || (vec![0f32; k * o], vec![0f32; o]);
+        let (dwp, db) = match dx.as_mut() {
+            Some(dx) => dx
+                .par_chunks_mut(bsz * g.img())
+                .enumerate()
+                .map(|(bi, dxb)| work(bi, Some(dxb)))
+                .reduce(zero, sum),
+            None => (0..n_blocks)
+                .into_par_iter()
+                .map(|bi| work(bi, None))
+                .reduce(zero, sum),
+        };
+        let mut dw = vec![0f32; o * k];
+        for (ki, kk) in self.k_order().enumerate() {
+            for oc in 0..o {
+                dw[oc * k + kk] = dwp[ki * o + oc];
+            }
+        }
+        (dx, dw, db)
+    }
+
+    /// Whether the direct kernel handles this problem (else [`conv2d_nhwc`] falls back).
+    fn supported(&self, spec: ConvSpec) -> bool {
+        let g = &self.g;
+        // The input gradient is written channels-last, one kernel row (KW·C floats) at a time.
+        g.o % LANES == 0
+            && (!spec.input_grad || (self.input == ActLayout::Nhwc && (g.kw * g.c) % LANES == 0))
+    }
+}
+
+std::thread_local! {
+    static FORCE_PORTABLE: core::cell::Cell<bool> = const { core::cell::Cell::new(false) };
+}
+
+/// Makes later [`conv2d_nhwc`] calls on this thread use the portable kernel even on AVX-512
+/// CPUs (for tests and benchmarks).
+pub fn set_force_portable(on: bool) {
+    FORCE_PORTABLE.with(|f| f.set(on));
+}
+
+/// `relu?(conv2d(x, w) + b)` with a channels-last `[N, OH, OW, O]` result, for `x` in
+/// `layout` (`[N, C, H, W]` or `[N, H, W, C]`), `w` `[O, C, KH, KW]` and `b` `[O]`.
+///
+/// On CPU f32 without padding, with `O` a multiple of 16 (and, when the input gradient is
+/// wanted from a channels-last input, `KW·C` a multiple of 16), the direct kernel runs;
+/// otherwise [`super::conv2d`] does, with the layouts permuted around it.
+pub fn conv2d_nhwc(
+    x: &Tensor,
+    layout: ActLayout,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    spec: ConvSpec,
+) -> Result<Tensor> {
+    let (o, _, _, _) = w.dims4()?;
+    let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
+    let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
+    let plan = if cpu_f32 && spec.padding == 0 {
+        Some(Plan::new(x.dims(), layout, w.dims(), spec, fast)?)
+    } else {
+        None
+    };
+    match plan {
+        Some(plan) if plan.supported(spec) => {
+            let b = match b {
+                Some(b) => {
+                    if b.dims() != [o] {
+                        bail!("conv2d_nhwc: bias shape {:?}, expected [{o}]", b.dims());
+                    }
+                    b.contiguous()?
+                }
+                None => Tensor::zeros(o, DType::F32, x.device())?,
+            };
+            x.contiguous()?
+                .apply_op3(&w.contiguous()?, &b, DirectConv { spec, layout, fast })
+        }
+        _ => {
+            let xn = match layout {
+                ActLayout::Nchw => x.clone(),
+                ActLayout::Nhwc => x.permute((0, 3, 1, 2))?,
+            };
+            super::conv2d(&xn, w, b, spec)?
+                .permute((0, 2, 3, 1))?
+                .contiguous()
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct DirectConv {
+    spec: ConvSpec,
+    layout: ActLayout,
+    /// The AVX-512 kernel (decided when the op is built, so the backward uses the same).
+    fast: bool,
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        bail!("conv2d_nhwc: {what} must be f32");
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => bail!("conv2d_nhwc: {what} must be contiguous"),
+    }
+}
+
+impl CustomOp3 for DirectConv {
+    fn name(&self) -> &'static str {
+        "docir-conv2d-direct"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let plan = Plan::new(l1.dims(), self.layout, l2.dims(), self.spec, self.fast)?;
+        let x = f32_slice(s1, l1, "input")?;
+        let w = f32_slice(s2, l2, "weight")?;
+        let b = f32_slice(s3, l3, "bias")?;
+        if b.len() != plan.g.o {
+            bail!(
+                "conv2d_nhwc: bias has {} elements, expected {}",
+                b.len(),
+                plan.g.o
+            );
+        }
+        let out = plan.forward(x, w, b, self.spec.relu);
+        let g = plan.g;
+        Ok((CpuStorage::F32(out), Shape::from((g.n, g.oh, g.ow, g.o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let plan = Plan::new(x.dims(), self.layout, w.dims(), self.spec, self.fast)?;
+        let input_grad = self.spec.input_grad && x.track_op();
+        let grad = grad.contiguous()?;
+        let (dx, dw, db) = {
+            let (xs, xl) = x.storage_and_layout();
+            let (ws, wl) = w.storage_and_layout();
+            let (rs, rl) = res.storage_and_layout();
+            let (gs, gl) = grad.storage_and_layout();
+            let (Storage::Cpu(xs), Storage::Cpu(ws), Storage::Cpu(rs), Storage::Cpu(gs)) =
+                (&*xs, &*ws, &*rs, &*gs)
+            else {
+                bail!("conv2d_nhwc: backward of the CPU kernel got a non-CPU tensor");
+            };
+            let gr = f32_slice(gs, gl, "output gradient")?;
+            let gm: Vec<f32> = if self.spec.relu {
+                let y = f32_slice(rs, rl, "output")?;
+                gr.iter()
+                    .zip(y)
+                    .map(|(g, y)| if *y > 0.0 { *g } else { 0.0 })
+                    .collect()
+            } else {
+                gr.to_vec()
+            };
+            plan.backward(
+                f32_slice(xs, xl, "input")?,
+                f32_slice(ws, wl, "weight")?,
+                &gm,
+                input_grad,
+            )
+        };
+        let dev = x.device();
+        let dx = match dx {
+            Some(dx) => Some(Tensor::from_vec(dx, x.shape(), dev)?),
+            None => None,
+        };
+        Ok((
+            dx,
+            Some(Tensor::from_vec(dw, w.shape(), dev)?),
+            Some(Tensor::from_vec(db, plan.g.o, dev)?),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn rand_vec(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+    }
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        a.iter()
+            .zip(&b)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs() / scale))
+    }
+
+    /// Forward and all gradients of [`conv2d_nhwc`] against the im2col + gemm op (itself
+    /// checked against stock candle), for an NCHW-stored input given in `layout`. The input
+    /// gradient is asked for on channels-last inputs (the direct kernel's case) only.
+    #[allow(clippy::too_many_arguments)]
+    fn check(
+        layout: ActLayout,
+        (n, c, h, wd): (usize, usize, usize, usize),
+        o: usize,
+        k: usize,
+        stride: usize,
+        relu: bool,
+        portable: bool,
+        seed: u64,
+    ) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let dev = &Device::Cpu;
+        let spec = ConvSpec {
+            stride,
+            padding: 0,
+            relu,
+            input_grad: layout == ActLayout::Nhwc,
+        };
+        let xn = Tensor::from_vec(rand_vec(n * c * h * wd, &mut rng), (n, c, h, wd), dev).unwrap();
+        let w = Var::from_tensor(
+            &Tensor::from_vec(rand_vec(o * c * k * k, &mut rng), (o, c, k, k), dev).unwrap(),
+        )
+        .unwrap();
+        let b =
+            Var::from_tensor(&Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap()).unwrap();
+        let (oh, ow) = ((h - k) / stride + 1, (wd - k) / stride + 1);
+        let probe =
+            Tensor::from_vec(rand_vec(n * oh * ow * o, &mut rng), (n, oh, ow, o), dev).unwrap();
+        let x = Var::from_tensor(&match layout {
+            ActLayout::Nchw => xn.clone(),
+            ActLayout::Nhwc => xn.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap(),
+        })
+        .unwrap();
+        set_force_portable(portable);
+        let fast = conv2d_nhwc(&x, layout, &w, Some(&b), spec).unwrap();
+        let gf = (&fast * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        set_force_portable(false);
+        let xr = Var::from_tensor(&xn).unwrap();
+        let slow = super::super::conv2d(&xr, &w, Some(&b), spec)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
+        let gs = (&slow * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(max_rel(&fast, &slow) < 1e-4, "forward differs");
+        for (name, v) in [("weight", &w), ("bias", &b)] {
+            let e = max_rel(gf.get(v).unwrap(), gs.get(v).unwrap());
+            assert!(e < 1e-4, "{name} gradient differs: {e}");
+        }
+        match layout {
+            ActLayout::Nchw => assert!(gf.get(&x).is_none(), "input gradient not asked for"),
+            ActLayout::Nhwc => {
+                let dx_ref = gs.get(&xr).unwrap().permute((0, 2, 3, 1)).unwrap();
+                let e = max_rel(gf.get(&x).unwrap(), &dx_ref);
+                assert!(e < 1e-4, "input gradient differs: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn nature_cnn_layers_match_the_gemm_op() {
+        for portable in [false, true] {
+            check(ActLayout::Nchw, (3, 4, 64, 64), 32, 8, 4, true, portable, 1);
+            check(
+                ActLayout::Nhwc,
+                (2, 32, 15, 15),
+                64,
+                4,
+                2,
+                true,
+                portable,
+                2,
+            );
+            check(ActLayout::Nhwc, (5, 64, 6, 6), 64, 3, 1, true, portable, 3);
+        }
+    }
+
+    #[test]
+    fn compact_layers_match_the_gemm_op() {
+        check(ActLayout::Nchw, (9, 4, 64, 64), 16, 4, 4, true, false, 4);
+        check(ActLayout::Nhwc, (4, 16, 16, 16), 32, 3, 2, true, false, 5);
+        check(ActLayout::Nhwc, (4, 32, 7, 7), 32, 3, 1, false, true, 6);
+    }
+
+    #[test]
+    fn unsupported_shapes_fall_back_with_the_same_result() {
+        // O = 5 is no multiple of 16; padding 1 is not taken by the direct kernel.
+        check(ActLayout::Nhwc, (2, 3, 9, 9), 5, 3, 2, true, false, 7);
+        let dev = &Device::Cpu;
+        let x = Tensor::ones((1, 6, 6, 16), DType::F32, dev).unwrap();
+        let w = Tensor::ones((16, 16, 3, 3), DType::F32, dev).unwrap();
+        let spec = ConvSpec {
+            padding: 1,
+            ..ConvSpec::new(1)
+        };
+        let y = conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, spec).unwrap();
+        assert_eq!(y.dims(), [1, 6, 6, 16]);
+        let v = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(v[0], 4.0 * 16.0, "corner sees 2×2 taps of 16 channels");
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let dev = &Device::Cpu;
+        let x = Tensor::zeros((1, 4, 4, 3), DType::F32, dev).unwrap();
+        let w = Tensor::zeros((16, 2, 2, 2), DType::F32, dev).unwrap();
+        assert!(conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, ConvSpec::new(1)).is_err());
+        let w = Tensor::zeros((16, 3, 5, 5), DType::F32, dev).unwrap();
+        assert!(conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, ConvSpec::new(1)).is_err());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(16))]
+        #[test]
+        fn random_shapes_match_the_gemm_op(
+            n in 1usize..5, c16 in 1usize..3, extra in 0usize..6, v in 1usize..6,
+            k in 1usize..5, stride in 1usize..4, relu: bool, portable: bool, seed: u64,
+        ) {
+            // NHWC inputs with KW·C a multiple of 16; O = 16·v exercises every tile group.
+            let c = 16 * c16;
+            check(ActLayout::Nhwc, (n, c, k + extra, k + (extra * 3) % 5), 16 * v, k, stride,
+                relu, portable, seed);
+            check(ActLayout::Nchw, (n, 3, k + extra, k + extra), 16 * v, k, stride, relu,
+                portable, seed ^ 1);
+        }
+    }
+}
