@@ -191,7 +191,7 @@ fn config_for(preset: Preset, classes: ClassList, w: usize, h: usize) -> Result<
         Preset::Vits14 => SegmenterConfig::vit_small_14(classes),
     };
     let p = cfg.backbone.patch_size;
-    if w % p != 0 || h % p != 0 {
+    if !w.is_multiple_of(p) || !h.is_multiple_of(p) {
         bail!(
             "frames are {w}x{h}, not a multiple of the patch size {p}; resize them (convert --size)"
         );

@@ -132,7 +132,7 @@ impl PpoConfig {
             return bad("num_envs, num_steps and num_minibatches must be > 0".to_string());
         }
         let batch_size = self.num_envs * self.num_steps;
-        if batch_size % self.num_minibatches != 0 {
+        if !batch_size.is_multiple_of(self.num_minibatches) {
             return bad(alloc::format!(
                 "batch of {batch_size} samples does not split into {} minibatches",
                 self.num_minibatches

@@ -153,7 +153,7 @@ pub fn encode_write_multiple(
     data: &[u8],
     out: &mut [u8],
 ) -> Result<usize, FrameError> {
-    if data.is_empty() || data.len() % 2 != 0 || data.len() > 246 {
+    if data.is_empty() || !data.len().is_multiple_of(2) || data.len() > 246 {
         return Err(FrameError::Encode(
             "register data must be 2..=246 bytes, even",
         ));

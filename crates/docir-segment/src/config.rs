@@ -76,7 +76,7 @@ impl VitConfig {
                 self.patch_size, self.embed_dim, self.depth, self.pos_grid
             ));
         }
-        if self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
+        if self.num_heads == 0 || !self.embed_dim.is_multiple_of(self.num_heads) {
             return bad(format!(
                 "num_heads {} must divide embed_dim {}",
                 self.num_heads, self.embed_dim
@@ -198,8 +198,8 @@ impl SegmenterConfig {
         let p = self.backbone.patch_size;
         if self.input_width == 0
             || self.input_height == 0
-            || self.input_width % p != 0
-            || self.input_height % p != 0
+            || !self.input_width.is_multiple_of(p)
+            || !self.input_height.is_multiple_of(p)
         {
             return Err(SegmentError::InvalidConfig(format!(
                 "input size {}x{} must be a non-zero multiple of the patch size {p}",

@@ -157,7 +157,7 @@ fn texture(rgb: &mut [u8], ids: &[u16], w: usize, rng: &mut ChaCha8Rng) {
         let (x, y) = ((i % w) as f32, (i / w) as f32);
         let s1 = (f1 * (x * t1.cos() + y * t1.sin()) + p1).sin();
         let s2 = (f2 * (x * t2.cos() + y * t2.sin()) + p2).sin();
-        let ch = if ((i % w) / cell + (i / w) / cell) % 2 == 0 {
+        let ch = if ((i % w) / cell + (i / w) / cell).is_multiple_of(2) {
             checker
         } else {
             -checker
@@ -217,7 +217,7 @@ pub fn export_sim_dataset(out: &Path, cfg: &SimExportConfig) -> Result<ClassList
         let mut recorded = 0;
         let mut t = 0usize;
         while recorded < cfg.frames_per_episode && written < cfg.frames {
-            if t >= skip && (t - skip) % cfg.stride.max(1) == 0 {
+            if t >= skip && (t - skip).is_multiple_of(cfg.stride.max(1)) {
                 for (view, dir) in [(&obs.base, &dirs[0]), (&obs.wrist, &dirs[1])] {
                     let mut ids = Vec::with_capacity(view.seg.len());
                     for (i, &id) in view.seg.iter().enumerate() {

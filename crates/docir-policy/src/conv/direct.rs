@@ -111,7 +111,8 @@ mod avx512 {
     /// `t < steps.len()`, `v < V`) lies inside the allocation its pointer points into; `out`
     /// aliases neither `a` nor `b`.
     #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
+    // Indexing acc[r][v] by both loop counters is what keeps the tile in registers.
+    #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
     pub(super) unsafe fn micro<const R: usize, const V: usize>(
         a: *const f32,
         rows: &[usize; R],
@@ -598,8 +599,9 @@ impl Plan {
     fn supported(&self, spec: ConvSpec) -> bool {
         let g = &self.g;
         // The input gradient is written channels-last, one kernel row (KW·C floats) at a time.
-        g.o % LANES == 0
-            && (!spec.input_grad || (self.input == ActLayout::Nhwc && (g.kw * g.c) % LANES == 0))
+        g.o.is_multiple_of(LANES)
+            && (!spec.input_grad
+                || (self.input == ActLayout::Nhwc && (g.kw * g.c).is_multiple_of(LANES)))
     }
 }
 
