@@ -188,6 +188,47 @@ impl Table {
     }
 }
 
+/// Where [`tiles`] writes: `len` floats at `ptr`, exclusively borrowed for `'a`. Built from
+/// initialised floats, or from not yet written memory that only the AVX-512 kernel fills (its
+/// first pass over a tile stores before any pass loads).
+struct OutBuf<'a> {
+    ptr: *mut f32,
+    len: usize,
+    init: bool,
+    _borrow: core::marker::PhantomData<&'a mut [f32]>,
+}
+
+impl<'a> OutBuf<'a> {
+    fn init(s: &'a mut [f32]) -> Self {
+        Self {
+            ptr: s.as_mut_ptr(),
+            len: s.len(),
+            init: true,
+            _borrow: core::marker::PhantomData,
+        }
+    }
+
+    fn uninit(s: &'a mut [core::mem::MaybeUninit<f32>]) -> Self {
+        Self {
+            ptr: s.as_mut_ptr().cast(),
+            len: s.len(),
+            init: false,
+            _borrow: core::marker::PhantomData,
+        }
+    }
+
+    /// The floats as a slice, for the portable kernel.
+    fn as_slice(&mut self) -> &mut [f32] {
+        assert!(
+            self.init,
+            "conv kernel: the portable kernel needs initialised output"
+        );
+        // SAFETY: built from an exclusive borrow of `len` initialised floats at `ptr` that
+        // lives for 'a, and `self` is borrowed mutably for the slice's lifetime.
+        unsafe { core::slice::from_raw_parts_mut(self.ptr, self.len) }
+    }
+}
+
 /// For `i < rows_a.len()` and each of the `vecs` vectors `v`:
 /// `out[rows_out[i] + 16v ..] = epi(Σ_t a[rows_a[i] + steps[t]] · b[t·b_stride + 16v ..])`,
 /// tiled over rows and over groups of up to four vectors. Panics if an extent does not fit
@@ -200,7 +241,7 @@ fn tiles(
     b: &[f32],
     b_stride: usize,
     vecs: usize,
-    out: &mut [f32],
+    mut out: OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
     fast: bool,
@@ -222,7 +263,7 @@ fn tiles(
             "conv kernel: b too small"
         );
     }
-    assert!(ro + vecs * LANES <= out.len(), "conv kernel: out too small");
+    assert!(ro + vecs * LANES <= out.len, "conv kernel: out too small");
     if let Some(bias) = epi.bias {
         assert!(bias.len() >= vecs * LANES, "conv kernel: bias too small");
     }
@@ -235,16 +276,16 @@ fn tiles(
         };
         match vg {
             1 => group::<{ tile_rows(1) }, 1>(
-                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
             ),
             2 => group::<{ tile_rows(2) }, 2>(
-                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
             ),
             3 => group::<{ tile_rows(3) }, 3>(
-                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
             ),
             _ => group::<{ tile_rows(4) }, 4>(
-                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
             ),
         }
         v0 += vg;
@@ -261,7 +302,7 @@ fn group<const R: usize, const V: usize>(
     b: &[f32],
     b_stride: usize,
     v0: usize,
-    out: &mut [f32],
+    out: &mut OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
     fast: bool,
@@ -301,7 +342,7 @@ fn tile_rows_pass<const R: usize, const V: usize>(
     steps: &[usize],
     b: &[f32],
     b_stride: usize,
-    out: &mut [f32],
+    out: &mut OutBuf<'_>,
     rows_out: &[usize],
     col: usize,
     epi: Epilogue<'_>,
@@ -317,7 +358,8 @@ fn tile_rows_pass<const R: usize, const V: usize>(
             // SAFETY: `fast` is only set when AVX-512F is present ([`has_avx512`]); `tiles`
             // checked that every a/b/out offset the kernel forms is inside its slice (`b`
             // here starts at step t0 and column `col`: (T-1-t0)·b_stride + 16V ≤ b.len());
-            // `out` is a distinct mutable borrow.
+            // `out` is an exclusive borrow; where it is not yet initialised the kernel's
+            // first pass stores every element of the tile before a later pass loads it.
             unsafe {
                 avx512::micro::<R, V>(
                     a.as_ptr(),
@@ -325,7 +367,7 @@ fn tile_rows_pass<const R: usize, const V: usize>(
                     steps,
                     b.as_ptr(),
                     b_stride,
-                    out.as_mut_ptr(),
+                    out.ptr,
                     &ro,
                     nr,
                     epi,
@@ -334,7 +376,7 @@ fn tile_rows_pass<const R: usize, const V: usize>(
             continue;
         }
         let _ = fast;
-        micro_portable::<R, V>(a, &ra, steps, b, b_stride, out, &ro, nr, epi);
+        micro_portable::<R, V>(a, &ra, steps, b, b_stride, out.as_slice(), &ro, nr, epi);
     }
 }
 
@@ -464,33 +506,51 @@ impl Plan {
         let g = &self.g;
         let (o, p) = (g.o, g.p());
         let wp = self.pack_k_major(w);
-        let mut out = vec![0f32; g.n * p * o];
+        let len = g.n * p * o;
         let bsz = self.block();
+        let block_len = bsz * p * o;
         let epi = Epilogue {
             bias: Some(bias),
             relu,
             accumulate: false,
         };
-        out.par_chunks_mut(bsz * p * o)
+        let block = |bi: usize, out_b: OutBuf<'_>| {
+            let nb = out_b.len / (p * o);
+            let i0 = bi * bsz;
+            let xb = &x[i0 * g.img()..(i0 + nb) * g.img()];
+            let rows_a = self.corners_of(nb);
+            let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
+            tiles(
+                xb,
+                &rows_a,
+                &self.taps,
+                &wp,
+                o,
+                o / LANES,
+                out_b,
+                &rows_out,
+                epi,
+                self.fast,
+            );
+        };
+        if !self.fast {
+            let mut out = vec![0f32; len];
+            out.par_chunks_mut(block_len)
+                .enumerate()
+                .for_each(|(bi, ob)| block(bi, OutBuf::init(ob)));
+            return out;
+        }
+        // The output is written once, so it is not zeroed first (that pass cost ~6 % of an
+        // inference step).
+        let mut out: Vec<f32> = Vec::with_capacity(len);
+        out.spare_capacity_mut()[..len]
+            .par_chunks_mut(block_len)
             .enumerate()
-            .for_each(|(bi, out_b)| {
-                let nb = out_b.len() / (p * o);
-                let xb = &x[bi * bsz * g.img()..(bi * bsz + nb) * g.img()];
-                let rows_a = self.corners_of(nb);
-                let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
-                tiles(
-                    xb,
-                    &rows_a,
-                    &self.taps,
-                    &wp,
-                    o,
-                    o / LANES,
-                    out_b,
-                    &rows_out,
-                    epi,
-                    self.fast,
-                );
-            });
+            .for_each(|(bi, ob)| block(bi, OutBuf::uninit(ob)));
+        // SAFETY: the blocks cover 0..len, and in each the tiles store every element: rows
+        // i·o for all nb·p positions × all o/16 vectors, the first pass over the steps without
+        // accumulation (a panic before this line leaves the Vec empty).
+        unsafe { out.set_len(len) };
         out
     }
 
@@ -535,7 +595,7 @@ impl Plan {
                     &gb[p0 * o..],
                     o,
                     o / LANES,
-                    &mut dwp,
+                    OutBuf::init(&mut dwp),
                     &dw_rows,
                     acc_epi,
                     self.fast,
@@ -560,7 +620,7 @@ impl Plan {
                         &wq[ky * span..],
                         k,
                         span / LANES,
-                        dxb,
+                        OutBuf::init(dxb),
                         &rows_out,
                         acc_epi,
                         self.fast,
