@@ -10,6 +10,10 @@
 //!
 //! On other devices, or for dtypes other than f32, [`conv2d`] falls back to candle's own
 //! `conv2d` + broadcast add + ReLU, so the same model runs on CUDA.
+//!
+//! The encoders use the faster [`direct`] kernel (no im2col, channels-last activations) on
+//! CPU; this im2col + gemm op serves other shapes (padding) and is the reference its tests
+//! compare against.
 // gemm's entry point is an `unsafe fn` on raw pointers: this module is the one place that calls
 // it, with extents checked against the slices right before each call.
 #![allow(unsafe_code)]
@@ -95,18 +99,22 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, spec: ConvSpec) -> Res
         .apply_op3(&w.contiguous()?, &b, FusedConv2d { spec })
 }
 
-static DIRECT: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(true);
-
-/// Whether [`crate::encoder::Encoder`] runs its convolutions through the direct channels-last
-/// kernel ([`direct::conv2d_nhwc`], the default on CPU) rather than im2col + gemm ([`conv2d`]).
-pub fn direct_enabled() -> bool {
-    DIRECT.load(core::sync::atomic::Ordering::Relaxed)
+std::thread_local! {
+    static DIRECT: core::cell::Cell<bool> = const { core::cell::Cell::new(true) };
 }
 
-/// Chooses the encoders' CPU convolution, process-wide (for benchmarks and comparisons):
-/// `true` the direct kernel, `false` im2col + gemm. Both give the same result up to rounding.
+/// Whether [`crate::encoder::Encoder`]s called on this thread run their convolutions through
+/// the direct channels-last kernel ([`direct::conv2d_nhwc`], the default on CPU) rather than
+/// im2col + gemm ([`conv2d`]).
+pub fn direct_enabled() -> bool {
+    DIRECT.with(|d| d.get())
+}
+
+/// Chooses the encoders' CPU convolution for calls on this thread (for benchmarks and
+/// comparisons): `true` the direct kernel, `false` im2col + gemm. Both give the same result
+/// up to rounding.
 pub fn set_direct(on: bool) {
-    DIRECT.store(on, core::sync::atomic::Ordering::Relaxed);
+    DIRECT.with(|d| d.set(on));
 }
 
 /// Keeps glibc from returning every large freed block to the kernel.

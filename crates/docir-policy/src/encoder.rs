@@ -178,6 +178,7 @@ pub struct Encoder {
     cfg: EncoderConfig,
     convs: Vec<Conv2d>,
     fc: Linear,
+    chunk: Option<usize>,
 }
 
 impl Encoder {
@@ -218,6 +219,7 @@ impl Encoder {
             cfg: cfg.clone(),
             convs,
             fc: Linear::new(w, Some(b)),
+            chunk: None,
         })
     }
 
@@ -229,6 +231,45 @@ impl Encoder {
     /// Feature size of the output.
     pub fn out_dim(&self) -> usize {
         self.cfg.out_dim
+    }
+}
+
+impl Encoder {
+    /// Sets how many images at most go through the layers together on CPU (`None`: about
+    /// 1 MiB of feature map per chunk, the default). The result does not depend on it.
+    pub fn set_chunk_images(&mut self, images: Option<usize>) {
+        self.chunk = images;
+    }
+
+    /// The direct-kernel forward of one chunk of images.
+    fn forward_direct(&self, xs: &Tensor) -> Result<Tensor> {
+        let n = xs.dim(0)?;
+        // Channels-last between the layers: the direct kernel's natural output.
+        let mut x = xs.clone();
+        let mut layout = ActLayout::Nchw;
+        for conv in &self.convs {
+            x = conv2d_nhwc(&x, layout, &conv.weight, conv.bias.as_ref(), conv.spec)?;
+            layout = ActLayout::Nhwc;
+        }
+        // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
+        let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
+        self.fc.forward(&x)?.relu()
+    }
+
+    /// Images per chunk of the direct forward: the largest feature map of a chunk is about
+    /// 1 MiB (half a core's L2).
+    fn chunk_images(&self) -> Result<usize> {
+        if let Some(c) = self.chunk {
+            return Ok(c.max(1));
+        }
+        let largest = self
+            .cfg
+            .feature_maps()?
+            .iter()
+            .map(|(c, h, w)| c * h * w * 4)
+            .max()
+            .unwrap_or(1);
+        Ok(((1 << 20) / largest.max(1)).max(1))
     }
 }
 
@@ -245,16 +286,18 @@ impl Module for Encoder {
             );
         }
         if crate::conv::direct_enabled() && xs.device().is_cpu() && xs.dtype() == DType::F32 {
-            // Channels-last between the layers: the direct kernel's natural output.
-            let mut x = xs.clone();
-            let mut layout = ActLayout::Nchw;
-            for conv in &self.convs {
-                x = conv2d_nhwc(&x, layout, &conv.weight, conv.bias.as_ref(), conv.spec)?;
-                layout = ActLayout::Nhwc;
+            let most = self.chunk_images()?;
+            if n <= most {
+                return self.forward_direct(xs);
             }
-            // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
-            let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
-            return self.fc.forward(&x)?.relu();
+            let chunk = n.div_ceil(n.div_ceil(most));
+            // A chunk of images goes through every layer before the next one starts, so each
+            // layer reads the previous one's output from cache rather than memory.
+            let mut parts = Vec::with_capacity(n.div_ceil(chunk));
+            for i0 in (0..n).step_by(chunk) {
+                parts.push(self.forward_direct(&xs.narrow(0, i0, chunk.min(n - i0))?)?);
+            }
+            return Tensor::cat(&parts, 0);
         }
         let mut x = xs.clone();
         for conv in &self.convs {
@@ -390,6 +433,43 @@ mod tests {
         };
         assert_eq!(values(3), values(3));
         assert_ne!(values(3), values(4));
+    }
+
+    #[test]
+    fn chunks_direct_kernel_and_gemm_agree() {
+        let cfg = EncoderConfig::nature_cnn(4, 44, 44);
+        let vm = VarMap::new();
+        let mut enc = new_in(&cfg, &vm, "e", &Device::Cpu).unwrap();
+        reinit(&vm, "e", 5).unwrap();
+        let x = Tensor::rand(0f32, 1.0, (7, 4, 44, 44), &Device::Cpu).unwrap();
+        let run = |enc: &Encoder| {
+            let y = enc.forward(&x).unwrap();
+            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let w = vm.data().lock().unwrap()["e.conv1.weight"].clone();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (flat(&y), flat(g.get(&w).unwrap()))
+        };
+        let close = |a: &[f32], b: &[f32]| {
+            let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+            a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 * scale)
+        };
+        enc.set_chunk_images(Some(7));
+        let whole = run(&enc);
+        for chunk in [1, 3] {
+            enc.set_chunk_images(Some(chunk));
+            let (y, g) = run(&enc);
+            assert!(
+                close(&y, &whole.0) && close(&g, &whole.1),
+                "chunk {chunk} differs"
+            );
+        }
+        crate::conv::set_direct(false);
+        let (y, g) = run(&enc);
+        crate::conv::set_direct(true);
+        assert!(
+            close(&y, &whole.0) && close(&g, &whole.1),
+            "im2col + gemm differs"
+        );
     }
 
     #[test]
