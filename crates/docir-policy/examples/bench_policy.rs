@@ -70,9 +70,6 @@ struct Args {
     /// Time only inference (`infer`) or only the update (`update`); the other reads 0.
     #[arg(long)]
     only: Option<String>,
-    /// Images per chunk of the encoders' direct forward (default: about 1 MiB of feature map).
-    #[arg(long)]
-    chunk: Option<usize>,
     /// With --convs-only: time only the direct kernel.
     #[arg(long)]
     direct: bool,
@@ -380,10 +377,7 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
         },
     };
     let vm = VarMap::new();
-    let mut net = Net::new(&cfg, &vm)?;
-    for e in &mut net.enc {
-        e.set_chunk_images(args.chunk);
-    }
+    let net = Net::new(&cfg, &vm)?;
     docir_policy::encoder::reinit(&vm, "", 0)?;
     let mut vars: Vec<(String, Var)> = vm
         .data()

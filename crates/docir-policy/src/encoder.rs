@@ -178,7 +178,6 @@ pub struct Encoder {
     cfg: EncoderConfig,
     convs: Vec<Conv2d>,
     fc: Linear,
-    chunk: Option<usize>,
 }
 
 impl Encoder {
@@ -219,7 +218,6 @@ impl Encoder {
             cfg: cfg.clone(),
             convs,
             fc: Linear::new(w, Some(b)),
-            chunk: None,
         })
     }
 
@@ -235,13 +233,7 @@ impl Encoder {
 }
 
 impl Encoder {
-    /// Sets how many images at most go through the layers together on CPU (`None`: about
-    /// 1 MiB of feature map per chunk, the default). The result does not depend on it.
-    pub fn set_chunk_images(&mut self, images: Option<usize>) {
-        self.chunk = images;
-    }
-
-    /// The direct-kernel forward of one chunk of images.
+    /// The forward through the direct kernel, channels-last between the layers.
     fn forward_direct(&self, xs: &Tensor) -> Result<Tensor> {
         let n = xs.dim(0)?;
         // Channels-last between the layers: the direct kernel's natural output.
@@ -254,22 +246,6 @@ impl Encoder {
         // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
         let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
         self.fc.forward(&x)?.relu()
-    }
-
-    /// Images per chunk of the direct forward: the largest feature map of a chunk is about
-    /// 1 MiB (half a core's L2).
-    fn chunk_images(&self) -> Result<usize> {
-        if let Some(c) = self.chunk {
-            return Ok(c.max(1));
-        }
-        let largest = self
-            .cfg
-            .feature_maps()?
-            .iter()
-            .map(|(c, h, w)| c * h * w * 4)
-            .max()
-            .unwrap_or(1);
-        Ok(((1 << 20) / largest.max(1)).max(1))
     }
 }
 
@@ -286,18 +262,7 @@ impl Module for Encoder {
             );
         }
         if crate::conv::direct_enabled() && xs.device().is_cpu() && xs.dtype() == DType::F32 {
-            let most = self.chunk_images()?;
-            if n <= most {
-                return self.forward_direct(xs);
-            }
-            let chunk = n.div_ceil(n.div_ceil(most));
-            // A chunk of images goes through every layer before the next one starts, so each
-            // layer reads the previous one's output from cache rather than memory.
-            let mut parts = Vec::with_capacity(n.div_ceil(chunk));
-            for i0 in (0..n).step_by(chunk) {
-                parts.push(self.forward_direct(&xs.narrow(0, i0, chunk.min(n - i0))?)?);
-            }
-            return Tensor::cat(&parts, 0);
+            return self.forward_direct(xs);
         }
         let mut x = xs.clone();
         for conv in &self.convs {
@@ -436,13 +401,13 @@ mod tests {
     }
 
     #[test]
-    fn chunks_direct_kernel_and_gemm_agree() {
+    fn direct_kernel_and_gemm_agree() {
         let cfg = EncoderConfig::nature_cnn(4, 44, 44);
         let vm = VarMap::new();
-        let mut enc = new_in(&cfg, &vm, "e", &Device::Cpu).unwrap();
+        let enc = new_in(&cfg, &vm, "e", &Device::Cpu).unwrap();
         reinit(&vm, "e", 5).unwrap();
         let x = Tensor::rand(0f32, 1.0, (7, 4, 44, 44), &Device::Cpu).unwrap();
-        let run = |enc: &Encoder| {
+        let run = || {
             let y = enc.forward(&x).unwrap();
             let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
             let w = vm.data().lock().unwrap()["e.conv1.weight"].clone();
@@ -453,23 +418,12 @@ mod tests {
             let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
             a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 * scale)
         };
-        enc.set_chunk_images(Some(7));
-        let whole = run(&enc);
-        for chunk in [1, 3] {
-            enc.set_chunk_images(Some(chunk));
-            let (y, g) = run(&enc);
-            assert!(
-                close(&y, &whole.0) && close(&g, &whole.1),
-                "chunk {chunk} differs"
-            );
-        }
+        let direct = run();
         crate::conv::set_direct(false);
-        let (y, g) = run(&enc);
+        let gemm = run();
         crate::conv::set_direct(true);
-        assert!(
-            close(&y, &whole.0) && close(&g, &whole.1),
-            "im2col + gemm differs"
-        );
+        assert!(close(&direct.0, &gemm.0), "features differ");
+        assert!(close(&direct.1, &gemm.1), "conv1 weight gradients differ");
     }
 
     #[test]
