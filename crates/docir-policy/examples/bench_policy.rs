@@ -122,8 +122,13 @@ impl Net {
     ) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let b = state.dim(0)?;
         let mut parts = Vec::with_capacity(3);
-        for (enc, x) in self.enc.iter().zip(views) {
-            parts.push(enc.forward(x)?.reshape((b, GROUPS * self.feat))?);
+        // The two views side by side, as `ActorCritic` runs them.
+        let (base, wrist) = rayon::join(
+            || self.enc[0].forward(views[0]),
+            || self.enc[1].forward(views[1]),
+        );
+        for f in [base?, wrist?] {
+            parts.push(f.reshape((b, GROUPS * self.feat))?);
         }
         parts.push(self.state.forward(state)?.relu()?);
         let mut h = Tensor::cat(&parts, 1)?;
@@ -377,7 +382,10 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
         },
     };
     let vm = VarMap::new();
-    let net = Net::new(&cfg, &vm)?;
+    let mut net = Net::new(&cfg, &vm)?;
+    for e in &mut net.enc {
+        e.set_direct(!args.gemm);
+    }
     docir_policy::encoder::reinit(&vm, "", 0)?;
     let mut vars: Vec<(String, Var)> = vm
         .data()
@@ -461,7 +469,6 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    docir_policy::conv::set_direct(!args.gemm);
     let kinds: Vec<EncoderKind> = match (&args.encoder, args.reference_only) {
         (_, true) => vec![EncoderKind::NatureCnn],
         (Some(e), _) => match e.as_str() {

@@ -18,6 +18,7 @@ use docir_sim::env::Action;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::backbone::{default_encoder, Encoder, EncoderConfig};
@@ -336,17 +337,25 @@ impl ActorCritic {
                     ),
                 });
             }
-            for (i, enc) in self.encoders.iter().enumerate() {
-                // Stack the groups into the batch: one shared CNN per view.
-                let x = images
-                    .narrow(1, i, 1)?
-                    .reshape((n * g, c, h, w))?
-                    .to_dtype(DType::F32)?
-                    .affine(1.0 / 255.0, 0.0)?;
-                let f = enc.forward(&x)?;
-                let fd = f.dim(1)?;
-                parts.push(f.reshape((n, g * fd))?);
-            }
+            // The views side by side: each one's single-threaded steps (conversion, weight
+            // packing, the small ops) overlap the other's parallel convolutions.
+            let views = self
+                .encoders
+                .par_iter()
+                .enumerate()
+                .map(|(i, enc)| -> Result<Tensor> {
+                    // Stack the groups into the batch: one shared CNN per view.
+                    let x = images
+                        .narrow(1, i, 1)?
+                        .reshape((n * g, c, h, w))?
+                        .to_dtype(DType::F32)?
+                        .affine(1.0 / 255.0, 0.0)?;
+                    let f = enc.forward(&x)?;
+                    let fd = f.dim(1)?;
+                    Ok(f.reshape((n, g * fd))?)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            parts.extend(views);
         }
         parts.push(self.proprio.forward(&obs.proprio)?.relu()?);
         if let Some(lin) = &self.state {

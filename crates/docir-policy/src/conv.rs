@@ -99,24 +99,6 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, spec: ConvSpec) -> Res
         .apply_op3(&w.contiguous()?, &b, FusedConv2d { spec })
 }
 
-std::thread_local! {
-    static DIRECT: core::cell::Cell<bool> = const { core::cell::Cell::new(true) };
-}
-
-/// Whether [`crate::encoder::Encoder`]s called on this thread run their convolutions through
-/// the direct channels-last kernel ([`direct::conv2d_nhwc`], the default on CPU) rather than
-/// im2col + gemm ([`conv2d`]).
-pub fn direct_enabled() -> bool {
-    DIRECT.with(|d| d.get())
-}
-
-/// Chooses the encoders' CPU convolution for calls on this thread (for benchmarks and
-/// comparisons): `true` the direct kernel, `false` im2col + gemm. Both give the same result
-/// up to rounding.
-pub fn set_direct(on: bool) {
-    DIRECT.with(|d| d.set(on));
-}
-
 /// Keeps glibc from returning every large freed block to the kernel.
 ///
 /// By default glibc serves allocations above a (dynamic) threshold with `mmap` and unmaps

@@ -178,6 +178,7 @@ pub struct Encoder {
     cfg: EncoderConfig,
     convs: Vec<Conv2d>,
     fc: Linear,
+    direct: bool,
 }
 
 impl Encoder {
@@ -218,6 +219,7 @@ impl Encoder {
             cfg: cfg.clone(),
             convs,
             fc: Linear::new(w, Some(b)),
+            direct: true,
         })
     }
 
@@ -233,6 +235,13 @@ impl Encoder {
 }
 
 impl Encoder {
+    /// Chooses the CPU convolution: `true` (the default) the direct channels-last kernel
+    /// ([`crate::conv::direct::conv2d_nhwc`]), `false` im2col + gemm ([`crate::conv::conv2d`]).
+    /// Both give the same result up to rounding; off the CPU candle's own conv runs either way.
+    pub fn set_direct(&mut self, on: bool) {
+        self.direct = on;
+    }
+
     /// The forward through the direct kernel, channels-last between the layers.
     fn forward_direct(&self, xs: &Tensor) -> Result<Tensor> {
         let n = xs.dim(0)?;
@@ -261,7 +270,7 @@ impl Module for Encoder {
                 cfg.width
             );
         }
-        if crate::conv::direct_enabled() && xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        if self.direct && xs.device().is_cpu() && xs.dtype() == DType::F32 {
             return self.forward_direct(xs);
         }
         let mut x = xs.clone();
@@ -404,10 +413,10 @@ mod tests {
     fn direct_kernel_and_gemm_agree() {
         let cfg = EncoderConfig::nature_cnn(4, 44, 44);
         let vm = VarMap::new();
-        let enc = new_in(&cfg, &vm, "e", &Device::Cpu).unwrap();
+        let mut enc = new_in(&cfg, &vm, "e", &Device::Cpu).unwrap();
         reinit(&vm, "e", 5).unwrap();
         let x = Tensor::rand(0f32, 1.0, (7, 4, 44, 44), &Device::Cpu).unwrap();
-        let run = || {
+        let run = |enc: &Encoder| {
             let y = enc.forward(&x).unwrap();
             let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
             let w = vm.data().lock().unwrap()["e.conv1.weight"].clone();
@@ -418,10 +427,9 @@ mod tests {
             let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
             a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4 * scale)
         };
-        let direct = run();
-        crate::conv::set_direct(false);
-        let gemm = run();
-        crate::conv::set_direct(true);
+        let direct = run(&enc);
+        enc.set_direct(false);
+        let gemm = run(&enc);
         assert!(close(&direct.0, &gemm.0), "features differ");
         assert!(close(&direct.1, &gemm.1), "conv1 weight gradients differ");
     }

@@ -629,23 +629,24 @@ impl Plan {
             }
             (dwp, db)
         };
-        let sum = |mut a: (Vec<f32>, Vec<f32>), b: (Vec<f32>, Vec<f32>)| {
-            a.0.iter_mut().zip(&b.0).for_each(|(x, y)| *x += y);
-            a.1.iter_mut().zip(&b.1).for_each(|(x, y)| *x += y);
-            a
-        };
-        let zero = || (vec![0f32; k * o], vec![0f32; o]);
-        let (dwp, db) = match dx.as_mut() {
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = match dx.as_mut() {
             Some(dx) => dx
                 .par_chunks_mut(bsz * g.img())
                 .enumerate()
                 .map(|(bi, dxb)| work(bi, Some(dxb)))
-                .reduce(zero, sum),
+                .collect(),
             None => (0..n_blocks)
                 .into_par_iter()
                 .map(|bi| work(bi, None))
-                .reduce(zero, sum),
+                .collect(),
         };
+        // Summed in block order, not in whatever tree work stealing made: the same inputs
+        // give the same gradient bit for bit.
+        let (mut dwp, mut db) = (vec![0f32; k * o], vec![0f32; o]);
+        for (pw, pb) in &partials {
+            dwp.iter_mut().zip(pw).for_each(|(x, y)| *x += y);
+            db.iter_mut().zip(pb).for_each(|(x, y)| *x += y);
+        }
         let mut dw = vec![0f32; o * k];
         for (ki, kk) in self.k_order().enumerate() {
             for oc in 0..o {
@@ -955,6 +956,29 @@ mod tests {
         assert_eq!(y.dims(), [1, 6, 6, 16]);
         let v = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(v[0], 4.0 * 16.0, "corner sees 2×2 taps of 16 channels");
+    }
+
+    #[test]
+    fn gradients_are_bit_identical_across_runs() {
+        let dev = &Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let x = Tensor::from_vec(rand_vec(64 * 9 * 9 * 32, &mut rng), (64, 9, 9, 32), dev).unwrap();
+        let x = Var::from_tensor(&x).unwrap();
+        let w = Tensor::from_vec(rand_vec(32 * 32 * 9, &mut rng), (32, 32, 3, 3), dev).unwrap();
+        let w = Var::from_tensor(&w).unwrap();
+        let grads = || {
+            let y = conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, ConvSpec::new(1)).unwrap();
+            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                v.iter().map(|f| f.to_bits()).collect()
+            };
+            (bits(g.get(&w).unwrap()), bits(g.get(&x).unwrap()))
+        };
+        let first = grads();
+        for _ in 0..4 {
+            assert!(grads() == first, "gradients changed between identical runs");
+        }
     }
 
     #[test]
