@@ -20,9 +20,9 @@ struct Args {
     /// Output PNG.
     #[arg(long)]
     out: PathBuf,
-    /// Title.
-    #[arg(long, default_value = "Pick, varying target, (2 cubes, 1 plate), 64²")]
-    title: String,
+    /// Title (default: the task, target and scene of the first run, from its run.json).
+    #[arg(long)]
+    title: Option<String>,
     /// `LABEL=RUN_DIR` (the folder holding metrics.csv); runs with one label share a colour.
     #[arg(required = true)]
     runs: Vec<String>,
@@ -59,7 +59,58 @@ fn main() -> Result<()> {
             group: *group,
         })
         .collect();
-    plot_comparison(&runs, &args.out, &args.title)?;
+    let title = match args.title {
+        Some(t) => t,
+        None => default_title(&args.runs[0]),
+    };
+    plot_comparison(&runs, &args.out, &title)?;
     println!("wrote {}", args.out.display());
     Ok(())
+}
+
+/// "Pick, varying target, (3 cubes, 2 plates), 64²" from the run.json of `LABEL=RUN_DIR`,
+/// or a generic title when that file does not say.
+fn default_title(spec: &str) -> String {
+    let generic = "Learning curves".to_string();
+    let Some((_, dir)) = spec.split_once('=') else {
+        return generic;
+    };
+    let Ok(text) = std::fs::read_to_string(PathBuf::from(dir).join("run.json")) else {
+        return generic;
+    };
+    let Ok(run) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return generic;
+    };
+    let env = &run["env"];
+    let (Some(task), Some(target), Some(cubes), Some(plates), Some(w), Some(h)) = (
+        env["task"].as_str(),
+        env["target"].as_str(),
+        env["cubes"].as_u64(),
+        env["plates"].as_u64(),
+        env["width"].as_u64(),
+        env["height"].as_u64(),
+    ) else {
+        return generic;
+    };
+    let mut task = task.to_string();
+    if let Some(first) = task.get_mut(..1) {
+        first.make_ascii_uppercase();
+    }
+    let plural = |n: u64, one: &str| {
+        if n == 1 {
+            format!("{n} {one}")
+        } else {
+            format!("{n} {one}s")
+        }
+    };
+    let size = if w == h {
+        format!("{w}²")
+    } else {
+        format!("{w}×{h}")
+    };
+    format!(
+        "{task}, {target} target, ({}, {}), {size}",
+        plural(cubes, "cube"),
+        plural(plates, "plate")
+    )
 }
