@@ -707,41 +707,65 @@ impl CustomOp3 for FusedConv2d {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = Geom::new(x.dims(), w.dims(), self.spec)?;
         let input_grad = self.spec.input_grad && x.track_op();
-        let grad = grad.contiguous()?;
-        let (dx, dw, db) = {
-            let (xs, xl) = x.storage_and_layout();
-            let (ws, wl) = w.storage_and_layout();
-            let (rs, rl) = res.storage_and_layout();
-            let (gs, gl) = grad.storage_and_layout();
-            let (Storage::Cpu(xs), Storage::Cpu(ws), Storage::Cpu(rs), Storage::Cpu(gs)) =
-                (&*xs, &*ws, &*rs, &*gs)
-            else {
-                bail!("conv2d: backward of the CPU kernel got a non-CPU tensor");
-            };
+        let relu = self.spec.relu;
+        let grads = with_bwd_slices(x, w, res, grad, |[x, w, res, grad]| {
             let args = BwdArgs {
                 g,
-                x: cpu_f32(xs, xl, "input")?,
-                w: cpu_f32(ws, wl, "weight")?,
-                res: if self.spec.relu {
-                    Some(cpu_f32(rs, rl, "output")?)
-                } else {
-                    None
-                },
-                grad: cpu_f32(gs, gl, "output gradient")?,
+                x,
+                w,
+                res: relu.then_some(res),
+                grad,
             };
-            args.run(input_grad)
-        };
-        let dev = x.device();
-        let dx = match dx {
-            Some(dx) => Some(Tensor::from_vec(dx, x.shape(), dev)?),
-            None => None,
-        };
-        Ok((
-            dx,
-            Some(Tensor::from_vec(dw, w.shape(), dev)?),
-            Some(Tensor::from_vec(db, g.o, dev)?),
-        ))
+            Ok(args.run(input_grad))
+        })?;
+        grads_to_tensors(x, w, grads)
     }
+}
+
+/// Runs `f` on the contiguous f32 data of a backward's input, weight, forward output and
+/// output gradient (all on the CPU).
+fn with_bwd_slices<R>(
+    x: &Tensor,
+    w: &Tensor,
+    res: &Tensor,
+    grad: &Tensor,
+    f: impl FnOnce([&[f32]; 4]) -> Result<R>,
+) -> Result<R> {
+    let grad = grad.contiguous()?;
+    let (xs, xl) = x.storage_and_layout();
+    let (ws, wl) = w.storage_and_layout();
+    let (rs, rl) = res.storage_and_layout();
+    let (gs, gl) = grad.storage_and_layout();
+    let (Storage::Cpu(xs), Storage::Cpu(ws), Storage::Cpu(rs), Storage::Cpu(gs)) =
+        (&*xs, &*ws, &*rs, &*gs)
+    else {
+        bail!("conv2d: backward of the CPU kernel got a non-CPU tensor");
+    };
+    f([
+        cpu_f32(xs, xl, "input")?,
+        cpu_f32(ws, wl, "weight")?,
+        cpu_f32(rs, rl, "output")?,
+        cpu_f32(gs, gl, "output gradient")?,
+    ])
+}
+
+/// Tensors shaped like `x`, `w` and the bias from a backward's (dx, dW, db).
+fn grads_to_tensors(
+    x: &Tensor,
+    w: &Tensor,
+    (dx, dw, db): (Option<Vec<f32>>, Vec<f32>, Vec<f32>),
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let dev = x.device();
+    let n_bias = db.len();
+    let dx = match dx {
+        Some(dx) => Some(Tensor::from_vec(dx, x.shape(), dev)?),
+        None => None,
+    };
+    Ok((
+        dx,
+        Some(Tensor::from_vec(dw, w.shape(), dev)?),
+        Some(Tensor::from_vec(db, n_bias, dev)?),
+    ))
 }
 
 #[cfg(test)]

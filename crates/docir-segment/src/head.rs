@@ -147,6 +147,27 @@ impl Decoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Var;
+
+    /// `c` on NCHW `x` (permuted to channels-last and back), as the decoder runs it.
+    fn conv3_nchw(c: &Conv3, x: &Tensor) -> Tensor {
+        let (n, _, h, w) = x.dims4().unwrap();
+        let nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+        let idx = im2col_index(n, h, w, x.device()).unwrap();
+        c.forward(&nhwc, &idx)
+            .unwrap()
+            .permute((0, 3, 1, 2))
+            .unwrap()
+    }
+
+    /// candle's own 3×3 "same" convolution plus bias.
+    fn reference(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+        let out = w.dim(0).unwrap();
+        x.conv2d(w, 1, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, out, 1, 1)).unwrap())
+            .unwrap()
+    }
 
     #[test]
     fn conv3_matches_a_direct_convolution() {
@@ -159,27 +180,9 @@ mod tests {
         map.insert("c.bias".into(), b.clone());
         let c = Conv3::new(&map, "c", inp, out).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, inp, h, w), &dev).unwrap();
-        let nhwc = x.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
-        let idx = im2col_index(2, h, w, &dev).unwrap();
-        let ours = c
-            .forward(&nhwc, &idx)
-            .unwrap()
-            .permute((0, 3, 1, 2))
-            .unwrap();
-        let reference = x
-            .conv2d(&wt, 1, 1, 1, 1)
-            .unwrap()
-            .broadcast_add(&b.reshape((1, out, 1, 1)).unwrap())
-            .unwrap();
-        let diff = crate::tests::max_abs_diff(&ours, &reference);
+        let diff = crate::tests::max_abs_diff(&conv3_nchw(&c, &x), &reference(&x, &wt, &b));
         assert!(diff < 1e-4, "{diff}");
     }
-}
-
-#[cfg(test)]
-mod grad_tests {
-    use super::*;
-    use candle_core::{Device, Var};
 
     #[test]
     fn conv3_gradients_match_candles_conv2d() {
@@ -194,31 +197,9 @@ mod grad_tests {
             w: wt.as_tensor().clone(),
             b: b.as_tensor().clone(),
         };
-        let nhwc = x.as_tensor().permute((0, 2, 3, 1)).unwrap();
-        let idx = im2col_index(2, h, w, &dev).unwrap();
-        let ours = c
-            .forward(&nhwc, &idx)
-            .unwrap()
-            .permute((0, 3, 1, 2))
-            .unwrap();
-        let g1 = (ours * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let reference = x
-            .as_tensor()
-            .conv2d(wt.as_tensor(), 1, 1, 1, 1)
-            .unwrap()
-            .broadcast_add(&b.as_tensor().reshape((1, out, 1, 1)).unwrap())
-            .unwrap();
-        let g2 = (reference * &probe)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let grads = |y: Tensor| (y * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g1 = grads(conv3_nchw(&c, x.as_tensor()));
+        let g2 = grads(reference(x.as_tensor(), wt.as_tensor(), b.as_tensor()));
         for v in [&wt, &b, &x] {
             let a = g1.get(v.as_tensor()).unwrap();
             let r = g2.get(v.as_tensor()).unwrap();

@@ -20,10 +20,10 @@
 // before the first call.
 #![allow(unsafe_code)]
 
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{ConvSpec, Geom};
+use super::{cpu_f32, grads_to_tensors, with_bwd_slices, ConvSpec, Geom};
 
 /// Memory order of a 4-d activation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -174,20 +174,6 @@ pub fn has_avx512() -> bool {
     }
 }
 
-/// Offsets into `a` with their maximum (kept so bounds are checked once per call).
-#[derive(Clone, Debug, Default)]
-struct Table {
-    idx: Vec<usize>,
-    max: usize,
-}
-
-impl Table {
-    fn new(idx: Vec<usize>) -> Self {
-        let max = idx.iter().copied().max().unwrap_or(0);
-        Self { idx, max }
-    }
-}
-
 /// Where [`tiles`] writes: `len` floats at `ptr`, exclusively borrowed for `'a`. Built from
 /// initialised floats, or from not yet written memory that only the AVX-512 kernel fills (its
 /// first pass over a tile stores before any pass loads).
@@ -237,7 +223,7 @@ impl<'a> OutBuf<'a> {
 fn tiles(
     a: &[f32],
     rows_a: &[usize],
-    steps: &Table,
+    steps: &[usize],
     b: &[f32],
     b_stride: usize,
     vecs: usize,
@@ -254,12 +240,12 @@ fn tiles(
     if rows_a.is_empty() || vecs == 0 {
         return;
     }
-    let ra = rows_a.iter().copied().max().unwrap_or(0);
-    let ro = rows_out.iter().copied().max().unwrap_or(0);
-    if !steps.idx.is_empty() {
-        assert!(ra + steps.max < a.len(), "conv kernel: a too small");
+    let max = |v: &[usize]| v.iter().copied().max().unwrap_or(0);
+    let (ra, ro) = (max(rows_a), max(rows_out));
+    if !steps.is_empty() {
+        assert!(ra + max(steps) < a.len(), "conv kernel: a too small");
         assert!(
-            (steps.idx.len() - 1) * b_stride + vecs * LANES <= b.len(),
+            (steps.len() - 1) * b_stride + vecs * LANES <= b.len(),
             "conv kernel: b too small"
         );
     }
@@ -298,7 +284,7 @@ fn tiles(
 fn group<const R: usize, const V: usize>(
     a: &[f32],
     rows_a: &[usize],
-    steps: &Table,
+    steps: &[usize],
     b: &[f32],
     b_stride: usize,
     v0: usize,
@@ -311,15 +297,15 @@ fn group<const R: usize, const V: usize>(
     // Steps in chunks whose rows of `b` (16 KiB) stay in L1 while every row tile passes over
     // them; partial sums go through `out`, the bias on the first chunk, ReLU on the last.
     let kc = (4096 / (V * LANES)).max(1);
-    let n_steps = steps.idx.len();
+    let n_steps = steps.len();
     if n_steps <= kc {
         let bp = b.get(col..).unwrap_or(&[]);
         tile_rows_pass::<R, V>(
-            a, rows_a, &steps.idx, bp, b_stride, out, rows_out, col, epi, fast,
+            a, rows_a, steps, bp, b_stride, out, rows_out, col, epi, fast,
         );
         return;
     }
-    for (ci, chunk) in steps.idx.chunks(kc).enumerate() {
+    for (ci, chunk) in steps.chunks(kc).enumerate() {
         let first = ci == 0;
         let last = (ci + 1) * kc >= n_steps;
         let e = Epilogue {
@@ -386,7 +372,7 @@ struct Plan {
     g: Geom,
     input: ActLayout,
     /// Offset of each tap (in the packed weight's `k` order) from its window's corner.
-    taps: Table,
+    taps: Vec<usize>,
     /// Offset of each output position's window corner within one image.
     corners: Vec<usize>,
     fast: bool,
@@ -439,7 +425,7 @@ impl Plan {
         Ok(Self {
             g,
             input,
-            taps: Table::new(taps),
+            taps,
             corners,
             fast,
         })
@@ -462,25 +448,15 @@ impl Plan {
             .collect()
     }
 
-    /// Weight `[O, C, KH, KW]` → `[K, O]` with `k` in the taps' order.
-    fn pack_k_major(&self, w: &[f32]) -> Vec<f32> {
+    /// Weight `[O, C, KH, KW]` with `k` in the taps' order: `[K, O]` if `k_major`, else
+    /// `[O, K]`.
+    fn pack(&self, w: &[f32], k_major: bool) -> Vec<f32> {
         let (o, k) = (self.g.o, self.g.k());
         let mut p = vec![0f32; k * o];
         for oc in 0..o {
             for (ki, kk) in self.k_order().enumerate() {
-                p[ki * o + oc] = w[oc * k + kk];
-            }
-        }
-        p
-    }
-
-    /// Weight `[O, C, KH, KW]` → `[O, K]` with `k` in the taps' order.
-    fn pack_o_major(&self, w: &[f32]) -> Vec<f32> {
-        let (o, k) = (self.g.o, self.g.k());
-        let mut p = vec![0f32; k * o];
-        for oc in 0..o {
-            for (ki, kk) in self.k_order().enumerate() {
-                p[oc * k + ki] = w[oc * k + kk];
+                let at = if k_major { ki * o + oc } else { oc * k + ki };
+                p[at] = w[oc * k + kk];
             }
         }
         p
@@ -505,7 +481,7 @@ impl Plan {
     fn forward(&self, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
         let g = &self.g;
         let (o, p) = (g.o, g.p());
-        let wp = self.pack_k_major(w);
+        let wp = self.pack(w, true);
         let len = g.n * p * o;
         let bsz = self.block();
         let block_len = bsz * p * o;
@@ -566,11 +542,10 @@ impl Plan {
         let (o, p, k) = (g.o, g.p(), g.k());
         let bsz = self.block();
         let n_blocks = g.n.div_ceil(bsz);
-        let wq = input_grad.then(|| self.pack_o_major(w));
+        let wq = input_grad.then(|| self.pack(w, false));
         let mut dx = input_grad.then(|| vec![0f32; g.n * g.img()]);
-        let tap_rows: Vec<usize> = self.taps.idx.clone();
         let dw_rows: Vec<usize> = (0..k).map(|i| i * o).collect();
-        let chan_steps = Table::new((0..o).collect());
+        let chan_steps: Vec<usize> = (0..o).collect();
         let acc_epi = Epilogue {
             bias: None,
             relu: false,
@@ -590,8 +565,8 @@ impl Plan {
                 let p0 = pi * DW_POSITIONS;
                 tiles(
                     xb,
-                    &tap_rows,
-                    &Table::new(cs.to_vec()),
+                    &self.taps,
+                    cs,
                     &gb[p0 * o..],
                     o,
                     o / LANES,
@@ -708,8 +683,8 @@ pub fn conv2d_nhwc(
                 }
                 None => Tensor::zeros(o, DType::F32, x.device())?,
             };
-            x.contiguous()?
-                .apply_op3(&w.contiguous()?, &b, DirectConv { spec, layout, fast })
+            let op = DirectConv { spec, plan };
+            x.contiguous()?.apply_op3(&w.contiguous()?, &b, op)
         }
         _ => {
             let xn = match layout {
@@ -723,21 +698,28 @@ pub fn conv2d_nhwc(
     }
 }
 
-#[derive(Clone, Copy, Debug)]
+/// The op: its plan is built once, in [`conv2d_nhwc`], for the forward and the backward.
+#[derive(Clone, Debug)]
 struct DirectConv {
     spec: ConvSpec,
-    layout: ActLayout,
-    /// The AVX-512 kernel (decided when the op is built, so the backward uses the same).
-    fast: bool,
+    plan: Plan,
 }
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        bail!("conv2d_nhwc: {what} must be f32");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => bail!("conv2d_nhwc: {what} must be contiguous"),
+impl DirectConv {
+    fn check(&self, x: &[usize], w: &[usize]) -> Result<()> {
+        let g = &self.plan.g;
+        let want_x = match self.plan.input {
+            ActLayout::Nchw => [g.n, g.c, g.h, g.w],
+            ActLayout::Nhwc => [g.n, g.h, g.w, g.c],
+        };
+        if x != want_x || w != [g.o, g.c, g.kh, g.kw] {
+            bail!(
+                "conv2d_nhwc: op planned for input {want_x:?} and weight {:?}, called with \
+                 {x:?} and {w:?}",
+                [g.o, g.c, g.kh, g.kw]
+            );
+        }
+        Ok(())
     }
 }
 
@@ -755,10 +737,11 @@ impl CustomOp3 for DirectConv {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let plan = Plan::new(l1.dims(), self.layout, l2.dims(), self.spec, self.fast)?;
-        let x = f32_slice(s1, l1, "input")?;
-        let w = f32_slice(s2, l2, "weight")?;
-        let b = f32_slice(s3, l3, "bias")?;
+        self.check(l1.dims(), l2.dims())?;
+        let plan = &self.plan;
+        let x = cpu_f32(s1, l1, "input")?;
+        let w = cpu_f32(s2, l2, "weight")?;
+        let b = cpu_f32(s3, l3, "bias")?;
         if b.len() != plan.g.o {
             bail!(
                 "conv2d_nhwc: bias has {} elements, expected {}",
@@ -779,22 +762,12 @@ impl CustomOp3 for DirectConv {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let plan = Plan::new(x.dims(), self.layout, w.dims(), self.spec, self.fast)?;
+        self.check(x.dims(), w.dims())?;
         let input_grad = self.spec.input_grad && x.track_op();
-        let grad = grad.contiguous()?;
-        let (dx, dw, db) = {
-            let (xs, xl) = x.storage_and_layout();
-            let (ws, wl) = w.storage_and_layout();
-            let (rs, rl) = res.storage_and_layout();
-            let (gs, gl) = grad.storage_and_layout();
-            let (Storage::Cpu(xs), Storage::Cpu(ws), Storage::Cpu(rs), Storage::Cpu(gs)) =
-                (&*xs, &*ws, &*rs, &*gs)
-            else {
-                bail!("conv2d_nhwc: backward of the CPU kernel got a non-CPU tensor");
-            };
-            let gr = f32_slice(gs, gl, "output gradient")?;
-            let gm: Vec<f32> = if self.spec.relu {
-                let y = f32_slice(rs, rl, "output")?;
+        let relu = self.spec.relu;
+        let grads = with_bwd_slices(x, w, res, grad, |[x, w, y, gr]| {
+            // The output gradient with the fused ReLU's mask applied.
+            let gm: Vec<f32> = if relu {
                 gr.iter()
                     .zip(y)
                     .map(|(g, y)| if *y > 0.0 { *g } else { 0.0 })
@@ -802,23 +775,9 @@ impl CustomOp3 for DirectConv {
             } else {
                 gr.to_vec()
             };
-            plan.backward(
-                f32_slice(xs, xl, "input")?,
-                f32_slice(ws, wl, "weight")?,
-                &gm,
-                input_grad,
-            )
-        };
-        let dev = x.device();
-        let dx = match dx {
-            Some(dx) => Some(Tensor::from_vec(dx, x.shape(), dev)?),
-            None => None,
-        };
-        Ok((
-            dx,
-            Some(Tensor::from_vec(dw, w.shape(), dev)?),
-            Some(Tensor::from_vec(db, plan.g.o, dev)?),
-        ))
+            Ok(self.plan.backward(x, w, &gm, input_grad))
+        })?;
+        grads_to_tensors(x, w, grads)
     }
 }
 
