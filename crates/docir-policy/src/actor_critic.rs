@@ -22,8 +22,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::backbone::{default_encoder, Encoder, EncoderConfig};
-use crate::obs::{Method, ObsSpec, ObsTensors};
-use crate::{PolicyError, Result};
+use crate::limits::{at_most, MAX_CHANNELS, MAX_IMAGE_SIDE, MAX_LAYERS, MAX_PARAMETERS, MAX_WIDTH};
+use crate::obs::{Camera, Method, ObsSpec, ObsTensors};
+use crate::{OutputComponent, PolicyError, Result};
 
 /// Dimensions of the arm action (TCP displacement).
 pub const ARM_DIM: usize = 3;
@@ -69,6 +70,7 @@ impl PolicyConfig {
     /// [`PolicyError::Config`] naming the bad field.
     pub fn validate(&self) -> Result<()> {
         self.obs.validate()?;
+        self.check_bounds()?;
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return Err(PolicyError::Config(alloc::format!(
                 "hidden = {:?} must be non-empty and positive",
@@ -100,7 +102,130 @@ impl PolicyConfig {
         if !self.log_std_init.is_finite() {
             return Err(PolicyError::Config("log_std_init must be finite".into()));
         }
+        let n = self.num_parameters()?;
+        if n > MAX_PARAMETERS {
+            return Err(PolicyError::Config(alloc::format!(
+                "the config implies {n} parameters, more than the limit of {MAX_PARAMETERS}"
+            )));
+        }
         Ok(())
+    }
+
+    /// Every size field within [`crate::limits`] (the observation spec's are checked by
+    /// [`ObsSpec::validate`]).
+    fn check_bounds(&self) -> Result<()> {
+        at_most("hidden (number of layers)", self.hidden.len(), MAX_LAYERS)?;
+        for (i, &h) in self.hidden.iter().enumerate() {
+            at_most(&alloc::format!("hidden[{i}]"), h, MAX_WIDTH)?;
+        }
+        at_most("proprio_hidden", self.proprio_hidden, MAX_WIDTH)?;
+        at_most("id_embed_dim", self.id_embed_dim, MAX_WIDTH)?;
+        let e = &self.encoder;
+        at_most("encoder.in_channels", e.in_channels, MAX_CHANNELS)?;
+        at_most("encoder.width", e.width, MAX_IMAGE_SIDE)?;
+        at_most("encoder.height", e.height, MAX_IMAGE_SIDE)?;
+        at_most("encoder.out_dim", e.out_dim, MAX_WIDTH)?;
+        Ok(())
+    }
+
+    /// Name and shape of every variable the network has, sorted by name: the keys and
+    /// shapes of its checkpoint's weights file. Computed from the config alone (nothing
+    /// sized by it is allocated), with checked arithmetic.
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] when a size is out of [`crate::limits`], the encoder's kernels
+    /// do not fit the images or a size overflows.
+    pub fn param_shapes(&self) -> Result<Vec<(String, Vec<usize>)>> {
+        self.check_bounds()?;
+        let overflow = || PolicyError::Config("the config's sizes overflow".to_string());
+        let mut shapes = alloc::collections::BTreeMap::new();
+        // A layer's `weight` and `bias` (candle_nn::linear: weight [out, in]).
+        let mut layer = |name: &str, weight: Vec<usize>, d_out: usize| {
+            shapes.insert(alloc::format!("{name}.weight"), weight);
+            shapes.insert(alloc::format!("{name}.bias"), alloc::vec![d_out]);
+        };
+        let spec = &self.obs;
+        let mut latent = self.proprio_hidden;
+        if spec.views() > 0 {
+            let e = &self.encoder;
+            let flat = e
+                .flat_dim()
+                .map_err(|err| PolicyError::Config(err.to_string()))?;
+            for cam in &spec.cameras {
+                let prefix = alloc::format!("encoder.{}", camera_name(*cam));
+                let mut c = e.in_channels;
+                for (i, l) in e.kind.layers().iter().enumerate() {
+                    layer(
+                        &alloc::format!("{prefix}.conv{i}"),
+                        alloc::vec![l.out_channels, c, l.kernel, l.kernel],
+                        l.out_channels,
+                    );
+                    c = l.out_channels;
+                }
+                layer(
+                    &alloc::format!("{prefix}.fc"),
+                    alloc::vec![e.out_dim, flat],
+                    e.out_dim,
+                );
+            }
+            let image = spec
+                .views()
+                .checked_mul(spec.groups())
+                .and_then(|v| v.checked_mul(e.out_dim))
+                .ok_or_else(overflow)?;
+            latent = latent.checked_add(image).ok_or_else(overflow)?;
+        }
+        layer(
+            "proprio",
+            alloc::vec![self.proprio_hidden, spec.proprio_dim],
+            self.proprio_hidden,
+        );
+        if spec.method == Method::State {
+            layer(
+                "state",
+                alloc::vec![self.proprio_hidden, spec.state_dim],
+                self.proprio_hidden,
+            );
+            latent = latent
+                .checked_add(self.proprio_hidden)
+                .ok_or_else(overflow)?;
+        }
+        if spec.method.uses_target_embedding() {
+            latent = latent.checked_add(self.id_embed_dim).ok_or_else(overflow)?;
+        }
+        let mut d = latent;
+        for (i, &h) in self.hidden.iter().enumerate() {
+            layer(&alloc::format!("trunk.{i}"), alloc::vec![h, d], h);
+            d = h;
+        }
+        layer("actor_mean", alloc::vec![ARM_DIM, d], ARM_DIM);
+        layer("gripper", alloc::vec![1, d], 1);
+        layer("critic", alloc::vec![1, d], 1);
+        if spec.method.uses_target_embedding() {
+            shapes.insert(
+                "id_embed.weight".to_string(),
+                alloc::vec![spec.num_objects, self.id_embed_dim],
+            );
+        }
+        shapes.insert("actor_logstd".to_string(), alloc::vec![1, ARM_DIM]);
+        Ok(shapes.into_iter().collect())
+    }
+
+    /// Number of scalar parameters the config implies, with checked arithmetic.
+    ///
+    /// # Errors
+    /// As [`PolicyConfig::param_shapes`]; [`PolicyError::Config`] when the count overflows.
+    pub fn num_parameters(&self) -> Result<usize> {
+        let overflow = || PolicyError::Config("the config's parameter count overflows".into());
+        self.param_shapes()?
+            .iter()
+            .try_fold(0usize, |acc, (_, dims)| {
+                let n = dims
+                    .iter()
+                    .try_fold(1usize, |a, &d| a.checked_mul(d))
+                    .ok_or_else(overflow)?;
+                acc.checked_add(n).ok_or_else(overflow)
+            })
     }
 
     /// Width of the trunk's input.
@@ -115,6 +240,31 @@ impl PolicyConfig {
             d += self.proprio_hidden;
         }
         d
+    }
+}
+
+/// The variable prefix of a camera's encoder (`encoder.<name>.`).
+fn camera_name(cam: Camera) -> &'static str {
+    match cam {
+        Camera::Base => "base",
+        Camera::Wrist => "wrist",
+    }
+}
+
+/// `Err(NonFiniteOutput)` for the first non-finite value of `values` (row-major, `width`
+/// per sample), `component` naming it by its column.
+fn check_finite(
+    values: &[f32],
+    width: usize,
+    component: impl Fn(usize) -> OutputComponent,
+) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(PolicyError::NonFiniteOutput {
+            sample: i / width,
+            component: component(i % width),
+            value: values[i],
+        }),
     }
 }
 
@@ -186,11 +336,10 @@ impl ActorCritic {
             if spec.views() == 0 {
                 break;
             }
-            let name = match cam {
-                crate::obs::Camera::Base => "base",
-                crate::obs::Camera::Wrist => "wrist",
-            };
-            encoders.push(Encoder::new(&cfg.encoder, vb.pp("encoder").pp(name))?);
+            encoders.push(Encoder::new(
+                &cfg.encoder,
+                vb.pp("encoder").pp(camera_name(*cam)),
+            )?);
         }
         let proprio = candle_nn::linear(spec.proprio_dim, cfg.proprio_hidden, vb.pp("proprio"))?;
         let state = if spec.method == Method::State {
@@ -429,6 +578,14 @@ impl ActorCritic {
                     .collect();
                 let noise = Tensor::from_vec(noise, (n, ARM_DIM), &self.device)?;
                 let arm = (mean.detach() + (noise * std.detach())?)?;
+                // A non-finite sample or logit is a fault, not an action (a NaN logit would
+                // otherwise always sample "open"). n × 4 values: cheap beside the forward.
+                check_finite(&arm.flatten_all()?.to_vec1::<f32>()?, ARM_DIM, |axis| {
+                    OutputComponent::ArmSample { axis }
+                })?;
+                check_finite(&logit.to_vec1::<f32>()?, 1, |_| {
+                    OutputComponent::GripperLogit
+                })?;
                 let p: Vec<f32> = candle_nn::ops::sigmoid(&logit)?.to_vec1()?;
                 let bits: Vec<f32> = p
                     .iter()
@@ -460,16 +617,20 @@ impl ActorCritic {
     }
 
     /// The deterministic action per sample: the clipped arm mean and the more likely gripper
-    /// state (evaluation mode).
+    /// state (evaluation and deployment mode).
     ///
     /// # Errors
-    /// Shape mismatches and candle errors.
+    /// [`PolicyError::NonFiniteOutput`] when any arm mean component or gripper logit is NaN
+    /// or ±∞ (checked before clamping: no action is returned for such a batch); shape
+    /// mismatches and candle errors.
     pub fn act_deterministic(&self, obs: &ObsTensors) -> Result<Vec<Action>> {
         let (mean, logit, _) = self.heads(obs)?;
-        let mean: Vec<Vec<f32>> = mean.to_vec2()?;
+        let mean: Vec<f32> = mean.flatten_all()?.to_vec1()?;
         let logit: Vec<f32> = logit.to_vec1()?;
+        check_finite(&mean, ARM_DIM, |axis| OutputComponent::ArmMean { axis })?;
+        check_finite(&logit, 1, |_| OutputComponent::GripperLogit)?;
         Ok(mean
-            .iter()
+            .chunks_exact(ARM_DIM)
             .zip(&logit)
             .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
             .collect())
@@ -555,6 +716,180 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A small State-method network (no images: fast) and a batch of `n` zero observations.
+    fn state_net(n: usize) -> (ActorCritic, ObsTensors) {
+        let mut spec = ObsSpec::new(Method::State, 8, 8, 2);
+        spec.state_dim = 5;
+        let mut cfg = PolicyConfig::new(spec.clone());
+        cfg.hidden = alloc::vec![16, 16];
+        cfg.proprio_hidden = 8;
+        let net = ActorCritic::new(cfg, &Device::Cpu, 1).unwrap();
+        let x = crate::obs::ObsBatch::zeros(&spec, n)
+            .to_tensors(&spec, &Device::Cpu)
+            .unwrap();
+        (net, x)
+    }
+
+    /// Overwrites the variable `name` of `net` with `values`.
+    fn poison(net: &ActorCritic, name: &str, values: &[f32]) {
+        let (_, var) = net
+            .named_vars()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .unwrap();
+        let t = Tensor::from_slice(values, var.dims(), &Device::Cpu).unwrap();
+        var.set(&t).unwrap();
+    }
+
+    #[test]
+    fn non_finite_gripper_logit_is_an_error_not_open() {
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let (net, x) = state_net(3);
+            assert_eq!(net.act_deterministic(&x).unwrap().len(), 3);
+            poison(&net, "gripper.bias", &[bad]);
+            let err = net.act_deterministic(&x).unwrap_err();
+            match err {
+                PolicyError::NonFiniteOutput {
+                    sample: 0,
+                    component: OutputComponent::GripperLogit,
+                    value,
+                } => assert!(
+                    value.is_nan() == bad.is_nan() && !value.is_finite(),
+                    "{value}"
+                ),
+                other => panic!("{bad}: expected NonFiniteOutput, got {other:?}"),
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let err = net.action_and_value(&x, None, Some(&mut rng)).unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    PolicyError::NonFiniteOutput {
+                        sample: 0,
+                        component: OutputComponent::GripperLogit,
+                        ..
+                    }
+                ),
+                "{bad}: {err:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn non_finite_arm_output_is_an_error_not_a_clamped_step() {
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let (net, x) = state_net(2);
+            poison(&net, "actor_mean.bias", &[0.0, bad, 0.0]);
+            let err = net.act_deterministic(&x).unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    PolicyError::NonFiniteOutput {
+                        sample: 0,
+                        component: OutputComponent::ArmMean { axis: 1 },
+                        ..
+                    }
+                ),
+                "{bad}: {err:?}"
+            );
+            assert!(err.to_string().contains("arm mean y"), "{err}");
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let err = net.action_and_value(&x, None, Some(&mut rng)).unwrap_err();
+            assert!(
+                matches!(
+                    err,
+                    PolicyError::NonFiniteOutput {
+                        sample: 0,
+                        component: OutputComponent::ArmSample { axis: 1 },
+                        ..
+                    }
+                ),
+                "{bad}: {err:?}"
+            );
+            // Re-scoring stored actions (the PPO update) is not an acting path: unchanged.
+            let a = Tensor::zeros((2, ACTION_DIM), DType::F32, &Device::Cpu).unwrap();
+            assert!(net.action_and_value(&x, Some(&a), None).is_ok());
+        }
+    }
+
+    #[test]
+    fn finite_outputs_are_still_clamped() {
+        let (net, x) = state_net(2);
+        poison(&net, "actor_mean.bias", &[1e30, -5.0, 0.25]);
+        poison(&net, "gripper.bias", &[1e30]);
+        for a in net.act_deterministic(&x).unwrap() {
+            assert_eq!(a.delta[0], 1.0);
+            assert_eq!(a.delta[1], -1.0);
+            assert!((a.delta[2] - 0.25).abs() < 0.1, "{:?}", a.delta);
+            assert_eq!(a.gripper, 1.0);
+        }
+    }
+
+    #[test]
+    fn param_shapes_match_the_built_network() {
+        for method in Method::ALL {
+            let mut spec = ObsSpec::new(method, 32, 32, 3);
+            spec.state_dim = 7;
+            let cfg = PolicyConfig::new(spec);
+            let net = ActorCritic::new(cfg.clone(), &Device::Cpu, 0).unwrap();
+            let built: Vec<(String, Vec<usize>)> = net
+                .named_vars()
+                .into_iter()
+                .map(|(n, v)| (n, v.dims().to_vec()))
+                .collect();
+            assert_eq!(cfg.param_shapes().unwrap(), built, "{method}");
+            assert_eq!(
+                cfg.num_parameters().unwrap(),
+                net.num_parameters(),
+                "{method}"
+            );
+        }
+    }
+
+    #[test]
+    fn oversized_configs_are_config_errors() {
+        let base = PolicyConfig::new(ObsSpec::new(Method::Docir, 64, 64, 3));
+        base.validate().unwrap();
+        let check = |cfg: &PolicyConfig, needle: &str| {
+            let t = std::time::Instant::now();
+            let err = cfg.validate().unwrap_err();
+            assert!(matches!(err, PolicyError::Config(_)), "{err:?}");
+            assert!(err.to_string().contains(needle), "{needle}: {err}");
+            // And building fails the same way, before allocating.
+            let err = ActorCritic::new(cfg.clone(), &Device::Cpu, 0).unwrap_err();
+            assert!(matches!(err, PolicyError::Config(_)), "{err:?}");
+            assert!(t.elapsed().as_secs() < 5);
+        };
+        let mut c = base.clone();
+        c.hidden[0] = 1 << 40;
+        check(&c, "hidden[0] = 1099511627776");
+        let mut c = base.clone();
+        c.obs.width = 1 << 20;
+        c.encoder.width = 1 << 20;
+        check(&c, "obs.width = 1048576");
+        let mut c = base.clone();
+        c.encoder.in_channels = 1 << 30;
+        check(&c, "encoder.in_channels = 1073741824");
+        let mut c = base.clone();
+        c.obs.cameras = alloc::vec![Camera::Base; 100];
+        check(&c, "views");
+        let mut c = base.clone();
+        c.proprio_hidden = usize::MAX;
+        check(&c, "proprio_hidden");
+        // Each width within bounds, the total not.
+        let mut c = base.clone();
+        c.hidden = alloc::vec![MAX_WIDTH; 3];
+        check(&c, "parameters");
+        // Images within bounds but an encoder too large in total.
+        let mut c = base;
+        c.obs.width = MAX_IMAGE_SIDE;
+        c.obs.height = MAX_IMAGE_SIDE;
+        c.encoder.width = MAX_IMAGE_SIDE;
+        c.encoder.height = MAX_IMAGE_SIDE;
+        c.encoder.out_dim = 4096;
+        check(&c, "parameters");
     }
 
     #[test]

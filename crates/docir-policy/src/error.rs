@@ -40,6 +40,29 @@ pub enum PolicyError {
         /// One line per missing, unexpected or mis-shaped tensor.
         report: String,
     },
+    /// A weight tensor of a checkpoint holds NaN or infinite values.
+    #[error("checkpoint {path}: weight `{tensor}` has {count} non-finite values (of {total})")]
+    NonFiniteWeight {
+        /// The weights file.
+        path: PathBuf,
+        /// The tensor's name (its checkpoint key, e.g. `trunk.0.weight`).
+        tensor: String,
+        /// How many of its values are NaN or ±∞.
+        count: usize,
+        /// How many values it has.
+        total: usize,
+    },
+    /// The network produced a NaN or infinite output (before any clamping): a fault, not an
+    /// action.
+    #[error("policy output {component} of sample {sample} is not finite ({value})")]
+    NonFiniteOutput {
+        /// Row of the batch.
+        sample: usize,
+        /// Which output.
+        component: OutputComponent,
+        /// The offending value (NaN, +∞ or −∞).
+        value: f32,
+    },
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {
@@ -67,6 +90,35 @@ pub enum PolicyError {
     /// The requested device is not available in this build.
     #[error("device {0:?} is not available: {1}")]
     Device(String, String),
+}
+
+/// One component of the policy's output, as [`PolicyError::NonFiniteOutput`] names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum OutputComponent {
+    /// The arm mean along `axis` (0 = x, 1 = y, 2 = z), deterministic action.
+    ArmMean {
+        /// 0, 1 or 2.
+        axis: usize,
+    },
+    /// The sampled (unclipped) arm action along `axis`, stochastic action.
+    ArmSample {
+        /// 0, 1 or 2.
+        axis: usize,
+    },
+    /// The gripper logit (for a sampled action: its close probability).
+    GripperLogit,
+}
+
+impl core::fmt::Display for OutputComponent {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let axis = |a: usize| ["x", "y", "z"].get(a).copied().unwrap_or("?");
+        match *self {
+            OutputComponent::ArmMean { axis: a } => write!(f, "arm mean {}", axis(a)),
+            OutputComponent::ArmSample { axis: a } => write!(f, "arm sample {}", axis(a)),
+            OutputComponent::GripperLogit => f.write_str("gripper logit"),
+        }
+    }
 }
 
 impl PolicyError {

@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod device;
 pub mod error;
 pub mod eval;
+pub mod limits;
 pub mod metrics;
 pub mod obs;
 pub mod plot;
@@ -24,5 +25,5 @@ pub mod venv;
 
 pub use actor_critic::{ActionAndValue, ActorCritic, PolicyConfig};
 pub use device::device;
-pub use error::{PolicyError, Result};
+pub use error::{OutputComponent, PolicyError, Result};
 pub use obs::{Camera, Method, ObsBatch, ObsEncoder, ObsSpec, ObsTensors};

@@ -198,6 +198,18 @@ impl ObsSpec {
     /// [`PolicyError::Config`] naming the field.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(PolicyError::Config(m));
+        // Bounds first: nothing sized by the spec is allocated before they hold.
+        use crate::limits::{at_most, MAX_IMAGE_SIDE, MAX_VIEWS, MAX_WIDTH};
+        at_most("obs.width", self.width, MAX_IMAGE_SIDE)?;
+        at_most("obs.height", self.height, MAX_IMAGE_SIDE)?;
+        at_most(
+            "number of views (obs.cameras)",
+            self.cameras.len(),
+            MAX_VIEWS,
+        )?;
+        at_most("obs.proprio_dim", self.proprio_dim, MAX_WIDTH)?;
+        at_most("obs.state_dim", self.state_dim, MAX_WIDTH)?;
+        at_most("obs.num_objects", self.num_objects, MAX_WIDTH)?;
         if self.method == Method::State {
             if self.state_dim == 0 {
                 return bad("obs.state_dim must be > 0 for method state".to_string());
