@@ -1,32 +1,46 @@
 //! The safety envelope and the [`SafeArm`] decorator that enforces it.
 //!
 //! # What the envelope guarantees
-//! For every command it lets through, with `p` the *measured* TCP position and `e` the emitted
-//! displacement (target `t = p + e`):
+//! Let `B = workspace ∩ {z ≥ table_clearance_m}` be the box, `p` the *measured* TCP position,
+//! `a` the *anchor* (the arm controller's own target, [`ArmState::anchor`]; `p` for arms
+//! without one) and `e` the emitted displacement (the arm is driven to `t = a + e`). For every
+//! command it lets through:
 //!
-//! 1. `e` is finite; non-finite commands, non-finite states and stale commands are refused
-//!    (the arm is told to [`hold`](crate::Arm::hold)) under every strategy.
+//! 1. `e` is finite; non-finite commands, non-finite states and stale commands (older than
+//!    `max_command_age_us`) are refused (the arm is told to [`hold`](crate::Arm::hold)) under
+//!    every strategy.
 //! 2. `|e| ≤ min(max_step_m, max_speed_mps · Δt)` with `Δt = min(now − last_emit, period)`
 //!    (the first command uses `Δt = period`), so the target never moves faster than
 //!    `max_speed_mps`, however fast commands arrive.
-//! 3. If `p` is inside the box `B = workspace ∩ {z ≥ table_clearance_m}`, then `t ∈ B`.
-//!    If `p` is outside `B` (robot started outside, or pushed out), `t` is never farther from
-//!    `B` than `p` on any axis: the envelope only lets the arm move back towards `B`.
+//! 3. `t ∈ B` whenever `a ∈ B`; an anchor in the tolerance band around `B` (below) only
+//!    yields targets no farther outside.
+//! 4. `|t − p| ≤ max_lead_m`: the target never runs farther ahead of the measured arm than
+//!    this, so an arm slower than the commands, or a frame error between target and
+//!    measurement, cannot accumulate into a runaway.
 //!
-//! # Clamping formula ([`LimitStrategy::Clamp`], [`LimitStrategy::ClampWithWarn`])
+//! The box is never widened. An arm measured outside `B` by more than `position_tolerance_m`
+//! (sensor noise and tracking error at the boundary) is *not commanded at all*: every command
+//! is refused with [`Violation::ArmOutside`]. The only motion allowed then is the explicit,
+//! slow [`SafeArm::recovery_step`] towards the box, at `recovery_speed_mps`, which a person
+//! has to ask for.
+//!
+//! # Clamping ([`LimitStrategy::Clamp`], [`LimitStrategy::ClampWithWarn`])
 //! ```text
-//! lo_i' = min(lo_i, p_i),  hi_i' = max(hi_i, p_i)          (box grown to contain p)
-//! t_i   = clamp(p_i + d_i, lo_i', hi_i')                   (per axis)
-//! e     = (t − p) · min(1, s / |t − p|),  s = min(max_step_m, max_speed_mps · Δt)
+//! t_i = clamp(a_i + d_i, lo_i, hi_i)                     (per axis, the box B itself)
+//! e   = (t − a) · min(1, s / |t − a|),  s = min(max_step_m, max_speed_mps · Δt)
+//! e   = e · σ,  σ = max{σ ∈ [0, 1] : |a + σe − p| ≤ max_lead_m}
 //! ```
-//! Scaling towards `p` keeps `t` inside the grown box (it is convex and contains `p`).
-//! [`LimitStrategy::Error`] instead refuses (and holds) any command that would need clamping.
+//! Both scalings move `t` towards `a` along a segment, which stays in the box (convex, and it
+//! contains `a`) and in the lead ball around `p` (convex, contains `a`: a larger lead is
+//! refused as [`Violation::Lead`]). [`LimitStrategy::Error`] refuses (and holds) any command
+//! that would need clamping.
 //!
 //! # Watchdog
 //! Once a first command has been accepted, if no fresh command is accepted for
 //! `watchdog_us`, [`SafetyEnvelope::poll_watchdog`] reports that a stop is due, once, and
 //! [`SafeArm::tick`] then calls `hold()` on the arm. Call `tick()` every control period (the
-//! Franka backend additionally decelerates to rest on its own when targets stop arriving).
+//! Franka backend additionally settles on its last target on its own when targets stop
+//! arriving).
 
 use core::fmt;
 
@@ -85,15 +99,25 @@ pub struct EnvelopeConfig {
     pub control_period_us: u64,
     /// Stop the arm when no fresh command was accepted for this long, µs.
     pub watchdog_us: u64,
-    /// Refuse commands whose `stamp_us` is farther than this from now, µs.
+    /// Refuse commands whose `stamp_us` is farther than this from now, µs. Stamp commands
+    /// with the capture time of the frames they were computed from, so slow perception
+    /// makes the arm hold.
     pub max_command_age_us: u64,
+    /// Largest distance the target may lead the measured TCP, metres.
+    pub max_lead_m: f32,
+    /// How far outside the box a *measured* position may lie and still count as inside
+    /// (noise, tracking error at the boundary), metres. Targets always stay in the box.
+    pub position_tolerance_m: f32,
+    /// Speed of the explicit recovery move into the box, m/s.
+    pub recovery_speed_mps: f32,
     /// What to do with commands beyond a geometric limit.
     pub strategy: LimitStrategy,
 }
 
 impl Default for EnvelopeConfig {
     /// A box in front of a Panda on a table: x 0.2–0.8, y ±0.4, z 0–0.7 m, 1 cm table
-    /// clearance, 3 cm steps at 20 Hz (0.6 m/s), watchdog 3 periods, commands ≤ 2 periods old.
+    /// clearance, 3 cm steps at 20 Hz (0.6 m/s), watchdog 3 periods, commands ≤ 2 periods old,
+    /// a target at most 5 cm ahead of the arm, 5 mm position tolerance, 5 cm/s recovery.
     fn default() -> Self {
         Self {
             workspace: Workspace {
@@ -106,6 +130,9 @@ impl Default for EnvelopeConfig {
             control_period_us: 50_000,
             watchdog_us: 150_000,
             max_command_age_us: 100_000,
+            max_lead_m: 0.05,
+            position_tolerance_m: 0.005,
+            recovery_speed_mps: 0.05,
             strategy: LimitStrategy::ClampWithWarn,
         }
     }
@@ -133,8 +160,19 @@ pub enum Violation {
     },
     /// The target would leave the workspace box or go below the table clearance.
     OutsideWorkspace {
-        /// The requested target `p + d`.
+        /// The requested target `a + d`.
         target: Vec3,
+    },
+    /// The arm (or its controller's target) is outside the box: it is not commanded until an
+    /// explicit recovery move brings it back.
+    ArmOutside {
+        /// The measured (or target) position that lies outside.
+        position: Vec3,
+    },
+    /// The target would lead the measured TCP by more than `max_lead_m`.
+    Lead {
+        /// `|t − p|` of the request (or of the current anchor), metres.
+        lead_m: f32,
     },
 }
 
@@ -155,6 +193,17 @@ impl fmt::Display for Violation {
                 f,
                 "target ({}, {}, {}) is outside the workspace or below the table clearance",
                 target[0], target[1], target[2]
+            ),
+            Violation::ArmOutside { position } => write!(
+                f,
+                "the arm is at ({}, {}, {}), outside the envelope: not commanded (an explicit \
+                 recovery move can bring it back)",
+                position[0], position[1], position[2]
+            ),
+            Violation::Lead { lead_m } => write!(
+                f,
+                "the target would lead the measured TCP by {lead_m} m (frame error or arm \
+                 not following)"
             ),
         }
     }
@@ -235,6 +284,10 @@ fn norm(v: &Vec3) -> f32 {
     libm::sqrtf(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 }
 
+fn dist(x: &Vec3, y: &Vec3) -> f32 {
+    norm(&[x[0] - y[0], x[1] - y[1], x[2] - y[2]])
+}
+
 impl SafetyEnvelope {
     /// An envelope with these limits.
     ///
@@ -260,6 +313,22 @@ impl SafetyEnvelope {
         if !(cfg.max_speed_mps.is_finite() && cfg.max_speed_mps > 0.0) {
             return Err(SafetyError::InvalidConfig(
                 "max_speed_mps must be finite and > 0",
+            ));
+        }
+        for (v, what) in [
+            (cfg.max_lead_m, "max_lead_m must be finite and > 0"),
+            (
+                cfg.recovery_speed_mps,
+                "recovery_speed_mps must be finite and > 0",
+            ),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(SafetyError::InvalidConfig(what));
+            }
+        }
+        if !(cfg.position_tolerance_m.is_finite() && cfg.position_tolerance_m >= 0.0) {
+            return Err(SafetyError::InvalidConfig(
+                "position_tolerance_m must be finite and >= 0",
             ));
         }
         if cfg.control_period_us == 0 || cfg.watchdog_us == 0 {
@@ -334,15 +403,27 @@ impl SafetyEnvelope {
         self.stopped = false;
 
         let p = state.ee_pos;
-        let d = cmd.delta;
+        let a = state.anchor();
         let b = self.effective_box();
-        let requested = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
+        if let Some(v) = self.arm_outside(&p, &a) {
+            return self.refuse(v);
+        }
+        let lead_now = dist(&a, &p);
+        if lead_now > self.cfg.max_lead_m {
+            return self.refuse(Violation::Lead { lead_m: lead_now });
+        }
+        let d = cmd.delta;
+        let requested = [a[0] + d[0], a[1] + d[1], a[2] + d[2]];
         let allowed = self.allowed_step_m(now_us);
         let requested_m = norm(&d);
 
         let mut violation = None;
         if !b.contains(&requested) {
             violation = Some(Violation::OutsideWorkspace { target: requested });
+        }
+        let lead = dist(&requested, &p);
+        if lead > self.cfg.max_lead_m {
+            violation = Some(Violation::Lead { lead_m: lead });
         }
         if requested_m > allowed {
             violation = Some(Violation::TooFast {
@@ -357,29 +438,11 @@ impl SafetyEnvelope {
             }
         }
 
-        // Unchanged commands pass bit for bit: `p + d` is exactly what was checked.
-        let mut e = d;
-        if violation.is_some() {
-            for i in 0..3 {
-                let lo = b.min[i].min(p[i]);
-                let hi = b.max[i].max(p[i]);
-                e[i] = requested[i].clamp(lo, hi) - p[i];
-                // `t - p` is rounded: step towards zero until `p + e` is inside again.
-                let mut guard = 0;
-                while !(lo..=hi).contains(&(p[i] + e[i])) && guard < 8 {
-                    e[i] = toward_zero(e[i]);
-                    guard += 1;
-                }
-            }
-            let n = norm(&e);
-            if n > allowed {
-                // Shrink a little below the limit so f32 rounding of p + e cannot exceed it.
-                let s = allowed / n * (1.0 - 1e-6);
-                for v in &mut e {
-                    *v *= s;
-                }
-            }
-        }
+        // Unchanged commands pass bit for bit: `a + d` is exactly what was checked.
+        let e = match violation {
+            None => d,
+            Some(_) => self.clamp(&a, &p, &requested, allowed),
+        };
         self.last_emit_us = Some(now_us);
         match violation {
             None => self.stats.passed += 1,
@@ -396,6 +459,111 @@ impl SafetyEnvelope {
             delta: e,
             clamped: violation,
         }
+    }
+
+    /// The box grown by the position tolerance: where a *measured* position may lie.
+    fn tolerance_box(&self) -> Workspace {
+        let mut b = self.effective_box();
+        let tol = self.cfg.position_tolerance_m;
+        for i in 0..3 {
+            b.min[i] -= tol;
+            b.max[i] += tol;
+        }
+        b
+    }
+
+    /// Whether the arm (measured `p`) or its controller's target `a` lies outside the box
+    /// beyond the tolerance.
+    fn arm_outside(&self, p: &Vec3, a: &Vec3) -> Option<Violation> {
+        let t = self.tolerance_box();
+        [p, a]
+            .into_iter()
+            .find(|x| !t.contains(x))
+            .map(|x| Violation::ArmOutside { position: *x })
+    }
+
+    /// The clamped displacement from `a` for a request `r` (see the module docs).
+    fn clamp(&self, a: &Vec3, p: &Vec3, r: &Vec3, allowed: f32) -> Vec3 {
+        let b = self.effective_box();
+        let mut e = [0.0f32; 3];
+        for i in 0..3 {
+            // An anchor in the tolerance band may stay where it is, never go farther out.
+            let lo = b.min[i].min(a[i]);
+            let hi = b.max[i].max(a[i]);
+            e[i] = r[i].clamp(lo, hi) - a[i];
+            // `t - a` is rounded: step towards zero until `a + e` is inside again.
+            let mut guard = 0;
+            while !(lo..=hi).contains(&(a[i] + e[i])) && guard < 8 {
+                e[i] = toward_zero(e[i]);
+                guard += 1;
+            }
+        }
+        let n = norm(&e);
+        if n > allowed {
+            // A little below the limit so f32 rounding of a + e cannot exceed it.
+            let s = allowed / n * (1.0 - 1e-6);
+            for v in &mut e {
+                *v *= s;
+            }
+        }
+        // Largest σ with |w + σe| ≤ L, w = a − p (|w| ≤ L was checked).
+        let w = [a[0] - p[0], a[1] - p[1], a[2] - p[2]];
+        let t = [w[0] + e[0], w[1] + e[1], w[2] + e[2]];
+        let l = self.cfg.max_lead_m;
+        if norm(&t) > l {
+            let ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+            let we = w[0] * e[0] + w[1] * e[1] + w[2] * e[2];
+            let ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+            let disc = (we * we - ee * (ww - l * l)).max(0.0);
+            let sigma = ((-we + libm::sqrtf(disc)) / ee).clamp(0.0, 1.0) * (1.0 - 1e-5);
+            for v in &mut e {
+                *v *= sigma;
+            }
+        }
+        e
+    }
+
+    /// The displacement of one period of the explicit recovery move: from the anchor towards
+    /// the box point nearest the measured TCP (1 cm inside each face), at most
+    /// `recovery_speed_mps · Δt` long. `None` once the arm is inside the box.
+    ///
+    /// # Errors
+    /// The violation when the state is not finite, or the target already leads by more
+    /// than `max_lead_m` (the arm is not following).
+    pub fn recovery_delta(
+        &mut self,
+        state: &ArmState,
+        now_us: u64,
+    ) -> Result<Option<Vec3>, Violation> {
+        if !state.is_finite() {
+            return Err(Violation::BadState);
+        }
+        let b = self.effective_box();
+        let (p, a) = (state.ee_pos, state.anchor());
+        if b.contains(&p) && self.tolerance_box().contains(&a) {
+            return Ok(None);
+        }
+        let lead = dist(&a, &p);
+        if lead > self.cfg.max_lead_m {
+            return Err(Violation::Lead { lead_m: lead });
+        }
+        let mut goal = [0.0f32; 3];
+        for i in 0..3 {
+            let m = (0.5 * (b.max[i] - b.min[i])).min(0.01);
+            goal[i] = p[i].clamp(b.min[i] + m, b.max[i] - m);
+        }
+        let dir = [goal[0] - a[0], goal[1] - a[1], goal[2] - a[2]];
+        let n = norm(&dir);
+        let dt_us = match self.last_emit_us {
+            Some(t) => now_us.saturating_sub(t).min(self.cfg.control_period_us),
+            None => self.cfg.control_period_us,
+        };
+        let step = (self.cfg.recovery_speed_mps * (dt_us as f32 * 1e-6)).min(n);
+        self.last_emit_us = Some(now_us);
+        if n == 0.0 {
+            return Ok(Some([0.0; 3]));
+        }
+        Ok(Some(dir.map(|v| v / n * step)))
     }
 
     /// Whether a watchdog stop is due at `now_us`: true once per silence longer than
@@ -507,6 +675,32 @@ impl<A: Arm, C: Clock> SafeArm<A, C> {
         Ok(false)
     }
 
+    /// One period of the explicit, slow recovery move into the box (see
+    /// [`SafetyEnvelope::recovery_delta`]): call it every control period, only when a person
+    /// asked for the arm to be brought back. Returns `true` once the arm is inside (nothing
+    /// is sent then).
+    ///
+    /// # Errors
+    /// [`SafeArmError::Safety`] when no safe recovery step exists (the arm holds),
+    /// [`SafeArmError::Arm`] when the driver fails.
+    pub fn recovery_step(&mut self) -> Result<bool, SafeArmError<A::Error>> {
+        let state = self.arm.state().map_err(SafeArmError::Arm)?;
+        let now = self.clock.now_us();
+        match self.envelope.recovery_delta(&state, now) {
+            Ok(None) => Ok(true),
+            Ok(Some(delta)) => {
+                self.arm
+                    .command_ee_delta(&EeDeltaCommand::new(delta, now))
+                    .map_err(SafeArmError::Arm)?;
+                Ok(false)
+            }
+            Err(v) => {
+                self.arm.hold().map_err(SafeArmError::Arm)?;
+                Err(SafeArmError::Safety(SafetyError::Refused(v)))
+            }
+        }
+    }
+
     /// Clears a latched arm fault (only when the caller asks) and resets the envelope's timing.
     ///
     /// # Errors
@@ -560,6 +754,17 @@ impl<A: Arm, C: Clock> Arm for SafeArm<A, C> {
 
     fn hold(&mut self) -> Result<(), Self::Error> {
         self.arm.hold().map_err(SafeArmError::Arm)
+    }
+
+    /// Starts the arm's motion session with the envelope's timing reset (the watchdog arms
+    /// with the first command).
+    fn start_motion(&mut self) -> Result<(), Self::Error> {
+        self.envelope.reset();
+        self.arm.start_motion().map_err(SafeArmError::Arm)
+    }
+
+    fn stop_motion(&mut self) -> Result<(), Self::Error> {
+        self.arm.stop_motion().map_err(SafeArmError::Arm)
     }
 }
 
@@ -668,21 +873,84 @@ mod tests {
     }
 
     #[test]
-    fn outside_box_only_moves_back() {
+    fn an_arm_outside_the_box_is_never_commanded_and_the_box_never_grows() {
+        for strategy in [LimitStrategy::Error, LimitStrategy::Clamp] {
+            let mut e = env(strategy);
+            let before = e.effective_box();
+            // 0.84 m up: far above the 0.7 m top.
+            let s = state_at([0.5, 0.0, 0.84]);
+            for (i, d) in [[0.0, 0.0, -0.02], [0.0, 0.0, 0.02], [0.0; 3]]
+                .into_iter()
+                .enumerate()
+            {
+                let now = i as u64 * 50_000;
+                assert!(matches!(
+                    e.filter(&EeDeltaCommand::new(d, now), &s, now),
+                    Decision::Refuse(Violation::ArmOutside { .. })
+                ));
+            }
+            assert_eq!(e.effective_box(), before);
+            // A controller target outside the box is refused the same way.
+            let mut s = state_at([0.5, 0.0, 0.3]);
+            s.target_pos = Some([0.5, 0.0, 0.9]);
+            assert!(matches!(
+                e.filter(&EeDeltaCommand::new([0.0; 3], 200_000), &s, 200_000),
+                Decision::Refuse(Violation::ArmOutside { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn within_the_tolerance_band_targets_go_back_into_the_box() {
         let mut e = env(LimitStrategy::Clamp);
-        let s = state_at([0.9, 0.0, 0.3]);
+        // 3 mm below the 1 cm floor (noise): commanded, but never lower.
+        let s = state_at([0.5, 0.0, 0.007]);
         let Decision::Move { delta, .. } =
-            e.filter(&EeDeltaCommand::new([0.02, 0.0, 0.0], 0), &s, 0)
+            e.filter(&EeDeltaCommand::new([0.0, 0.0, -0.01], 0), &s, 0)
         else {
-            panic!()
+            panic!("expected a move")
         };
-        assert_eq!(delta[0], 0.0);
-        let Decision::Move { delta, .. } =
-            e.filter(&EeDeltaCommand::new([-0.02, 0.0, 0.0], 50_000), &s, 50_000)
+        assert!(delta[2] >= 0.0, "{delta:?}");
+    }
+
+    #[test]
+    fn targets_are_anchored_on_the_controller_target_and_may_not_lead_far() {
+        let mut e = env(LimitStrategy::Clamp);
+        let mut s = state_at([0.5, 0.0, 0.3]);
+        s.target_pos = Some([0.5, 0.0, 0.34]);
+        // 4 cm ahead already: another 3 cm up is cut at the 5 cm lead.
+        let Decision::Move { delta, clamped } =
+            e.filter(&EeDeltaCommand::new([0.0, 0.0, 0.03], 0), &s, 0)
         else {
-            panic!()
+            panic!("expected a move")
         };
-        assert!(delta[0] < -0.019);
+        assert!(matches!(clamped, Some(Violation::Lead { .. })));
+        assert!(delta[2] > 0.009 && delta[2] <= 0.01, "{delta:?}");
+        // More than 5 cm ahead: refused.
+        s.target_pos = Some([0.5, 0.0, 0.36]);
+        assert!(matches!(
+            e.filter(&EeDeltaCommand::new([0.0; 3], 50_000), &s, 50_000),
+            Decision::Refuse(Violation::Lead { .. })
+        ));
+    }
+
+    #[test]
+    fn recovery_moves_slowly_towards_the_box_and_ends_inside() {
+        let mut e = env(LimitStrategy::Clamp);
+        let mut p = [0.5f32, 0.0, 0.84];
+        let mut now = 0;
+        let mut steps = 0;
+        while let Some(d) = e.recovery_delta(&state_at(p), now).unwrap() {
+            assert!(norm(&d) <= 0.05 * 0.05 + 1e-6, "{d:?}");
+            p = [p[0] + d[0], p[1] + d[1], p[2] + d[2]];
+            now += 50_000;
+            steps += 1;
+            assert!(steps < 200, "no progress: {p:?}");
+        }
+        assert!(e.effective_box().contains(&p), "{p:?}");
+        // 0.84 → 0.69 at 2.5 mm per period: 60 periods.
+        assert!((55..=65).contains(&steps), "{steps}");
+        assert_eq!(e.recovery_delta(&state_at(p), now), Ok(None));
     }
 
     #[test]

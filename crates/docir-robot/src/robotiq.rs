@@ -549,7 +549,12 @@ impl<P: RtuPort> ErrorType for Robotiq2F<P> {
 }
 
 impl<P: RtuPort> Gripper for Robotiq2F<P> {
+    /// Activates only a gripper whose status says it is not active: the activation sequence
+    /// starts with a reset, which opens the fingers and drops a held object.
     fn activate(&mut self) -> Result<(), RobotiqError> {
+        if self.refresh_activation()? {
+            return Ok(());
+        }
         self.activate_blocking().map(|_| ())
     }
 

@@ -313,6 +313,7 @@ impl SimRobot {
             watchdog_us: 3 * STEP_US,
             max_command_age_us: STEP_US,
             strategy,
+            ..EnvelopeConfig::default()
         }
     }
 
@@ -379,6 +380,7 @@ impl Arm for SimArm {
             qd: p.qd,
             ee_pos: ee,
             ee_quat: p.ee_quat,
+            target_pos: None,
             stamp_us: s.steps * STEP_US,
         })
     }

@@ -28,6 +28,21 @@ pub trait Arm: ErrorType {
     /// Stops and holds the current pose (zero velocity). Must be safe to call at any time,
     /// repeatedly.
     fn hold(&mut self) -> Result<(), Self::Error>;
+
+    /// Starts a motion session: the arm accepts motion commands from now on (Franka: the
+    /// 1 kHz torque-level loop starts, holding the current pose). Call it only once the
+    /// checks and the operator's confirmation are done. By default a no-op, for arms that
+    /// are always ready (simulated, mocks).
+    fn start_motion(&mut self) -> Result<(), Self::Error> {
+        Ok(())
+    }
+
+    /// Ends the motion session cleanly: the arm comes to rest where it is and the controller
+    /// leaves motion control the proper way. Safe to call when no session runs. By default a
+    /// no-op.
+    fn stop_motion(&mut self) -> Result<(), Self::Error> {
+        Ok(())
+    }
 }
 
 /// A parallel gripper.
@@ -144,6 +159,12 @@ impl<T: Arm + ?Sized> Arm for &mut T {
     }
     fn hold(&mut self) -> Result<(), Self::Error> {
         T::hold(self)
+    }
+    fn start_motion(&mut self) -> Result<(), Self::Error> {
+        T::start_motion(self)
+    }
+    fn stop_motion(&mut self) -> Result<(), Self::Error> {
+        T::stop_motion(self)
     }
 }
 

@@ -118,19 +118,31 @@ pub struct ArmState {
     pub ee_pos: Vec3,
     /// TCP orientation as a unit quaternion `[w, x, y, z]`.
     pub ee_quat: [f32; 4],
+    /// Where the arm's own controller is driving the TCP (its current target, same frame as
+    /// `ee_pos`), for arms that track a target on their own (Franka's 1 kHz loop). Commands
+    /// are applied to this position, not to the measured one; `None`: the arm moves from
+    /// `ee_pos` (simulated arm, mocks).
+    pub target_pos: Option<Vec3>,
     /// When this state was measured (µs, the arm's clock).
     pub stamp_us: u64,
 }
 
 impl ArmState {
-    /// Whether positions, velocities and pose are all finite.
+    /// Whether positions, velocities, pose and target are all finite.
     pub fn is_finite(&self) -> bool {
         self.q
             .iter()
             .chain(self.qd.iter())
             .chain(self.ee_pos.iter())
             .chain(self.ee_quat.iter())
+            .chain(self.target_pos.iter().flatten())
             .all(|v| v.is_finite())
+    }
+
+    /// The position a displacement command is applied to: the controller's target if the
+    /// arm has one, else the measured TCP.
+    pub fn anchor(&self) -> Vec3 {
+        self.target_pos.unwrap_or(self.ee_pos)
     }
 }
 
@@ -141,6 +153,7 @@ impl Default for ArmState {
             qd: [0.0; ARM_DOF],
             ee_pos: [0.0; 3],
             ee_quat: [1.0, 0.0, 0.0, 0.0],
+            target_pos: None,
             stamp_us: 0,
         }
     }

@@ -1,5 +1,6 @@
 //! Property tests: no sequence of commands (random, NaN, huge, stale, bursty) makes the
-//! envelope emit a target outside the workspace or faster than the speed limit.
+//! envelope emit a target outside the workspace, faster than the speed limit or farther
+//! ahead of the arm than the lead limit, and an arm outside the box is never commanded.
 
 use docir_robot::{
     ArmState, Decision, EeDeltaCommand, EnvelopeConfig, LimitStrategy, SafetyEnvelope, Vec3,
@@ -29,6 +30,8 @@ struct Step {
     age_us: i64,
     /// A disturbance added to the measured pose (the arm not following exactly).
     disturbance: Vec3,
+    /// How far behind its controller's target the arm lags this step (fraction of the step).
+    lag: f32,
 }
 
 fn step() -> impl Strategy<Value = Step> {
@@ -37,12 +40,14 @@ fn step() -> impl Strategy<Value = Step> {
         prop_oneof![4 => 40_000u64..60_000, 2 => 0u64..10_000, 1 => 60_000u64..1_000_000],
         prop_oneof![8 => 0i64..50_000, 1 => 100_001i64..10_000_000, 1 => -10_000_000i64..-100_001],
         [-0.002f32..0.002, -0.002f32..0.002, -0.002f32..0.002],
+        prop_oneof![2 => Just(0.0f32), 1 => 0.0f32..1.0],
     )
-        .prop_map(|(delta, gap_us, age_us, disturbance)| Step {
+        .prop_map(|(delta, gap_us, age_us, disturbance, lag)| Step {
             delta,
             gap_us,
             age_us,
             disturbance,
+            lag,
         })
 }
 
@@ -69,7 +74,14 @@ fn norm(v: &Vec3) -> f64 {
     v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt()
 }
 
-fn run(start: Vec3, steps: &[Step], strategy: LimitStrategy) -> Result<(), TestCaseError> {
+/// Drives the envelope from `start`; with `tracking`, the arm has a controller target that
+/// it follows with a lag (as Franka's loop), else commands apply to the measured pose.
+fn run(
+    start: Vec3,
+    steps: &[Step],
+    strategy: LimitStrategy,
+    tracking: bool,
+) -> Result<(), TestCaseError> {
     let cfg = EnvelopeConfig {
         strategy: if strategy == LimitStrategy::ClampWithWarn {
             // Same arithmetic as ClampWithWarn, without flooding the test output.
@@ -81,7 +93,10 @@ fn run(start: Vec3, steps: &[Step], strategy: LimitStrategy) -> Result<(), TestC
     };
     let mut env = SafetyEnvelope::new(cfg).unwrap();
     let b = env.effective_box();
+    let tol = cfg.position_tolerance_m;
+    let in_band = |x: &Vec3| (0..3).all(|i| dist(x[i], b.min[i], b.max[i]) <= tol);
     let mut p = start;
+    let mut target = start;
     let mut now: u64 = 1_000_000_000;
     let mut last_emit: Option<u64> = None;
     for s in steps {
@@ -89,9 +104,11 @@ fn run(start: Vec3, steps: &[Step], strategy: LimitStrategy) -> Result<(), TestC
         let stamp = (now as i64 - s.age_us).max(0) as u64;
         let state = ArmState {
             ee_pos: p,
+            target_pos: tracking.then_some(target),
             stamp_us: now,
             ..Default::default()
         };
+        let a = state.anchor();
         let allowed = {
             let dt = last_emit.map_or(cfg.control_period_us, |t| {
                 (now - t).min(cfg.control_period_us)
@@ -101,39 +118,50 @@ fn run(start: Vec3, steps: &[Step], strategy: LimitStrategy) -> Result<(), TestC
         match env.filter(&EeDeltaCommand::new(s.delta, stamp), &state, now) {
             Decision::Move { delta: e, .. } => {
                 prop_assert!(e.iter().all(|v| v.is_finite()), "non-finite output {e:?}");
+                prop_assert!(in_band(&p) && in_band(&a), "commanded from outside: {p:?}");
                 prop_assert!(
                     norm(&e) <= allowed + 1e-7,
                     "step {} > allowed {allowed}",
                     norm(&e)
                 );
-                let t = [p[0] + e[0], p[1] + e[1], p[2] + e[2]];
+                let t = [a[0] + e[0], a[1] + e[1], a[2] + e[2]];
                 for i in 0..3 {
-                    let before = dist(p[i], b.min[i], b.max[i]);
+                    let before = dist(a[i], b.min[i], b.max[i]);
                     let after = dist(t[i], b.min[i], b.max[i]);
                     prop_assert!(
                         after <= before,
-                        "axis {i}: target {t:?} farther from the box than {p:?}"
+                        "axis {i}: target {t:?} farther from the box than {a:?}"
                     );
                 }
-                if b.contains(&p) {
-                    prop_assert!(b.contains(&t), "target {t:?} left the box from {p:?}");
+                if b.contains(&a) {
+                    prop_assert!(b.contains(&t), "target {t:?} left the box from {a:?}");
                 }
+                let lead = [t[0] - p[0], t[1] - p[1], t[2] - p[2]];
+                prop_assert!(
+                    norm(&lead) <= f64::from(cfg.max_lead_m) + 1e-6,
+                    "target {t:?} leads {p:?} by {}",
+                    norm(&lead)
+                );
                 last_emit = Some(now);
-                // The arm follows, slightly off.
-                p = [
-                    t[0] + s.disturbance[0],
-                    t[1] + s.disturbance[1],
-                    t[2] + s.disturbance[2],
-                ];
+                target = t;
+                // The arm follows, slightly off and possibly lagging.
+                p = [0, 1, 2].map(|i| t[i] - s.lag * e[i] + s.disturbance[i]);
             }
             Decision::Refuse(v) => {
+                if !in_band(&p) {
+                    prop_assert!(matches!(v, Violation::ArmOutside { .. }) || !s.delta.iter().all(|x| x.is_finite()) || s.age_us.unsigned_abs() > cfg.max_command_age_us, "{v:?}");
+                }
                 if matches!(
                     v,
-                    Violation::TooFast { .. } | Violation::OutsideWorkspace { .. }
+                    Violation::TooFast { .. }
+                        | Violation::OutsideWorkspace { .. }
+                        | Violation::Lead { .. }
                 ) {
                     // Geometric refusals count as an emission time (nothing moved).
                     last_emit = Some(now);
                 }
+                // The arm holds: its target is where it is.
+                target = p;
             }
         }
     }
@@ -148,17 +176,19 @@ proptest! {
         start in [0.25f32..0.75, -0.35f32..0.35, 0.05f32..0.6],
         steps in prop::collection::vec(step(), 1..80),
         strategy in strategy(),
+        tracking in any::<bool>(),
     ) {
-        run(start, &steps, strategy)?;
+        run(start, &steps, strategy, tracking)?;
     }
 
     #[test]
-    fn only_moves_back_from_outside(
+    fn never_commands_an_arm_outside(
         start in [-2.0f32..2.0, -2.0f32..2.0, -1.0f32..2.0],
         steps in prop::collection::vec(step(), 1..80),
         strategy in strategy(),
+        tracking in any::<bool>(),
     ) {
-        run(start, &steps, strategy)?;
+        run(start, &steps, strategy, tracking)?;
     }
 
     #[test]

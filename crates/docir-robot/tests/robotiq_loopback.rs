@@ -219,6 +219,29 @@ fn activate_move_grasp_status() {
 }
 
 #[test]
+fn an_active_gripper_is_not_reset_by_activate() {
+    let (addr, h) = serve(Some(150), |_| Fault::None);
+    let stream = TcpStream::connect(&addr).unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_millis(150)))
+        .unwrap();
+    let mut g = Robotiq2F::new(stream.try_clone().unwrap(), cfg());
+    g.activate().unwrap();
+    g.close().unwrap();
+    g.wait_motion(Duration::from_secs(2)).unwrap();
+    assert!(g.state().unwrap().grasped);
+    // A second program start (a new driver on the same, still active gripper): activate()
+    // reads the status and leaves the grasp alone.
+    drop(g);
+    let mut again = Robotiq2F::new(stream, cfg());
+    again.activate().unwrap();
+    let st = again.state().unwrap();
+    assert!(st.grasped && st.ready, "the held object was dropped: {st:?}");
+    drop(again);
+    h.join().unwrap();
+}
+
+#[test]
 fn move_to_explicit_position() {
     let (addr, h) = serve(None, |_| Fault::None);
     let mut g = Robotiq2F::connect_tcp(&addr, cfg()).unwrap();
@@ -313,7 +336,7 @@ fn silence_times_out_and_driver_recovers() {
 #[test]
 fn gripper_fault_becomes_an_error() {
     let (addr, h) = serve(None, |n| {
-        if n >= 5 {
+        if n >= 6 {
             Fault::Gflt(0x0E)
         } else {
             Fault::None
@@ -336,8 +359,9 @@ fn gripper_fault_becomes_an_error() {
 
 #[test]
 fn dropped_connection_mid_motion_is_surfaced_fast() {
-    // Requests: reset, activate, 3 polls, close, then the link dies on the next poll.
-    let (addr, h) = serve(None, |n| if n == 7 { Fault::Drop } else { Fault::None });
+    // Requests: status (not active yet), reset, activate, 3 polls, close, then the link dies
+    // on the next poll.
+    let (addr, h) = serve(None, |n| if n == 8 { Fault::Drop } else { Fault::None });
     let mut g = Robotiq2F::connect_tcp(&addr, cfg()).unwrap();
     g.activate().unwrap();
     g.close().unwrap();
