@@ -387,31 +387,23 @@ impl SafetyEnvelope {
     /// formula). Updates the watchdog and the counters.
     pub fn filter(&mut self, cmd: &EeDeltaCommand, state: &ArmState, now_us: u64) -> Decision {
         self.stats.commands += 1;
-        if !cmd.is_finite() {
-            return self.refuse(Violation::NonFinite);
+        match self.would_refuse(cmd, state, now_us) {
+            Some(v @ (Violation::NonFinite | Violation::BadState | Violation::Stale { .. })) => {
+                return self.refuse(v)
+            }
+            refusal => {
+                // From here on the command is fresh: it feeds the watchdog even if refused for
+                // geometry, because the policy is alive.
+                self.last_fresh_us = Some(now_us);
+                self.stopped = false;
+                if let Some(v) = refusal {
+                    return self.refuse(v);
+                }
+            }
         }
-        if !state.is_finite() {
-            return self.refuse(Violation::BadState);
-        }
-        let age_us = now_us.abs_diff(cmd.stamp_us);
-        if age_us > self.cfg.max_command_age_us {
-            return self.refuse(Violation::Stale { age_us });
-        }
-        // From here on the command is fresh: it feeds the watchdog even if refused for
-        // geometry, because the policy is alive.
-        self.last_fresh_us = Some(now_us);
-        self.stopped = false;
-
         let p = state.ee_pos;
         let a = state.anchor();
         let b = self.effective_box();
-        if let Some(v) = self.arm_outside(&p, &a) {
-            return self.refuse(v);
-        }
-        let lead_now = dist(&a, &p);
-        if lead_now > self.cfg.max_lead_m {
-            return self.refuse(Violation::Lead { lead_m: lead_now });
-        }
         let d = cmd.delta;
         let requested = [a[0] + d[0], a[1] + d[1], a[2] + d[2]];
         let allowed = self.allowed_step_m(now_us);
@@ -459,6 +451,34 @@ impl SafetyEnvelope {
             delta: e,
             clamped: violation,
         }
+    }
+
+    /// The refusal [`filter`](Self::filter) would give `cmd` whatever its displacement: not
+    /// finite, a bad state, stale, the arm outside the box, or the target already leading by
+    /// more than `max_lead_m`. Changes nothing: a caller checks this before commanding other
+    /// devices (the gripper) on the same observation.
+    pub fn would_refuse(
+        &self,
+        cmd: &EeDeltaCommand,
+        state: &ArmState,
+        now_us: u64,
+    ) -> Option<Violation> {
+        if !cmd.is_finite() {
+            return Some(Violation::NonFinite);
+        }
+        if !state.is_finite() {
+            return Some(Violation::BadState);
+        }
+        let age_us = now_us.abs_diff(cmd.stamp_us);
+        if age_us > self.cfg.max_command_age_us {
+            return Some(Violation::Stale { age_us });
+        }
+        let (p, a) = (state.ee_pos, state.anchor());
+        if let Some(v) = self.arm_outside(&p, &a) {
+            return Some(v);
+        }
+        let lead_m = dist(&a, &p);
+        (lead_m > self.cfg.max_lead_m).then_some(Violation::Lead { lead_m })
     }
 
     /// The box grown by the position tolerance: where a *measured* position may lie.
@@ -632,6 +652,7 @@ pub struct SafeArm<A, C> {
     arm: A,
     clock: C,
     envelope: SafetyEnvelope,
+    last: Option<Decision>,
 }
 
 impl<A: Arm, C: Clock> SafeArm<A, C> {
@@ -642,7 +663,14 @@ impl<A: Arm, C: Clock> SafeArm<A, C> {
             arm,
             clock,
             envelope,
+            last: None,
         }
+    }
+
+    /// The envelope's verdict on the latest command (`None` before the first, or when the
+    /// state could not be read): what was sent, clamped or refused, for the run log.
+    pub fn last_decision(&self) -> Option<Decision> {
+        self.last
     }
 
     /// The envelope (limits and counters).
@@ -728,6 +756,7 @@ impl<A: Arm, C: Clock> Arm for SafeArm<A, C> {
     /// [`SafeArmError::Safety`] when refused (after holding the arm); [`SafeArmError::Arm`]
     /// when reading the state or sending fails (the arm is told to hold, best effort).
     fn command_ee_delta(&mut self, cmd: &EeDeltaCommand) -> Result<(), Self::Error> {
+        self.last = None;
         let state = match self.arm.state() {
             Ok(s) => s,
             Err(e) => {
@@ -736,7 +765,9 @@ impl<A: Arm, C: Clock> Arm for SafeArm<A, C> {
             }
         };
         let now = self.clock.now_us();
-        match self.envelope.filter(cmd, &state, now) {
+        let decision = self.envelope.filter(cmd, &state, now);
+        self.last = Some(decision);
+        match decision {
             Decision::Move { delta, .. } => {
                 let safe = EeDeltaCommand::new(delta, cmd.stamp_us);
                 if let Err(e) = self.arm.command_ee_delta(&safe) {
