@@ -6,15 +6,18 @@
 //! how it is scored: the simulator's ground truth, or an operator) and which [`Perception`]
 //! turns RGB into segmentation ids (the learned segmenter, or the simulator's true masks).
 
+use core::sync::atomic::{AtomicBool, Ordering};
 use core::time::Duration;
+use std::io::Write as _;
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 use docir_mask::IdMap;
 use docir_policy::{ActorCritic, ObsEncoder, PolicyError};
 use docir_robot::{
-    Arm, ArmState, Camera, Clock, EeDeltaCommand, Error as _, ErrorKind, Gripper, GripperCommand,
-    GripperState, SafeArm,
+    Arm, ArmState, Camera, Clock, Decision, EeDeltaCommand, Error as _, ErrorKind, Gripper,
+    GripperCommand, GripperState, SafeArm, SafeArmError, SafetyError, Violation,
 };
 use docir_segment::{SegmentError, Segmenter};
 use docir_sim::{Action, Observation, Proprio, View};
@@ -69,9 +72,29 @@ pub enum DeployError {
         /// The known object classes.
         known: String,
     },
-    /// The user interrupted (Ctrl-C).
+    /// The user interrupted (Ctrl-C, SIGTERM).
     #[error("interrupted")]
     Interrupted,
+    /// The policy's action is not finite: the whole action (arm and gripper) is refused.
+    #[error("refused a non-finite action {0:?} (arm and gripper): the policy is broken")]
+    InvalidAction([f32; 4]),
+    /// The per-view segmenters do not share one class list (the target is named once, and
+    /// both views' ids are read through one id map).
+    #[error("the {view} segmenter's classes differ from the base segmenter's: {detail}")]
+    ClassMismatch {
+        /// Which segmenter differs.
+        view: &'static str,
+        /// The first difference.
+        detail: String,
+    },
+    /// The per-step run log could not be written.
+    #[error("run log {path}: {message}")]
+    Log {
+        /// The log file.
+        path: String,
+        /// What failed.
+        message: String,
+    },
     /// The segmenter failed.
     #[error(transparent)]
     Segment(#[from] SegmentError),
@@ -126,13 +149,33 @@ impl LearnedMasks {
         }
     }
 
-    /// A segmenter per view. Their class lists must agree (the target is named once).
-    pub fn per_view(base: Segmenter, wrist: Segmenter) -> Self {
-        Self {
+    /// A segmenter per view. Their class lists must agree (the target is named once, and
+    /// the observation carries one id map).
+    ///
+    /// # Errors
+    /// [`DeployError::ClassMismatch`] naming the first class that differs.
+    pub fn per_view(base: Segmenter, wrist: Segmenter) -> Result<Self, DeployError> {
+        let (b, w) = (&base.classes().class, &wrist.classes().class);
+        let differ = |detail: String| DeployError::ClassMismatch {
+            view: "wrist",
+            detail,
+        };
+        if b.len() != w.len() {
+            return Err(differ(format!("{} classes, not {}", w.len(), b.len())));
+        }
+        for (i, (x, y)) in b.iter().zip(w).enumerate() {
+            if x.name != y.name || x.kind != y.kind {
+                return Err(differ(format!(
+                    "class {i} is `{}` ({:?}), not `{}` ({:?})",
+                    y.name, y.kind, x.name, x.kind
+                )));
+            }
+        }
+        Ok(Self {
             base,
             wrist: Some(wrist),
             parallel: true,
-        }
+        })
     }
 
     /// Loads `dir/base` and `dir/wrist` if both exist, else one checkpoint in `dir`.
@@ -142,10 +185,7 @@ impl LearnedMasks {
     pub fn load(dir: &Path, device: &candle_core::Device) -> Result<Self, DeployError> {
         let (b, w) = (dir.join("base"), dir.join("wrist"));
         if b.is_dir() && w.is_dir() {
-            Ok(Self::per_view(
-                Segmenter::load(&b, device)?,
-                Segmenter::load(&w, device)?,
-            ))
+            Self::per_view(Segmenter::load(&b, device)?, Segmenter::load(&w, device)?)
         } else {
             Ok(Self::shared(Segmenter::load(dir, device)?))
         }
@@ -201,6 +241,17 @@ pub fn resolve_target(classes: &[String], name: &str) -> Result<String, DeployEr
     }
 }
 
+/// Both views' ids must mean the same: the observation reads them through one id map.
+fn same_ids(views: [Segmented; 2]) -> Result<[Segmented; 2], DeployError> {
+    if views[0].id_map != views[1].id_map {
+        return Err(DeployError::ClassMismatch {
+            view: "wrist",
+            detail: "its segmentation ids map to other classes than the base view's".into(),
+        });
+    }
+    Ok(views)
+}
+
 fn segmented(s: docir_segment::Segmentation) -> Segmented {
     Segmented {
         seg: s.ids,
@@ -221,9 +272,9 @@ impl Perception for LearnedMasks {
                 let sw = sw.map_err(|_| {
                     DeployError::Scene("the wrist segmentation thread panicked".into())
                 })?;
-                Ok([segmented(sb?), segmented(sw?)])
+                same_ids([segmented(sb?), segmented(sw?)])
             }
-            Some(wrist) => Ok([
+            Some(wrist) => same_ids([
                 segmented(self.base.segment(&b.rgb, b.width, b.height)?),
                 segmented(wrist.segment(&w.rgb, w.width, w.height)?),
             ]),
@@ -369,7 +420,7 @@ impl Controller {
 }
 
 /// Milliseconds per stage of one control step.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct StepTiming {
     /// Capturing both frames.
     pub capture_ms: f64,
@@ -405,6 +456,123 @@ pub struct Rig<A, C, G, B, W> {
     /// Wall-clock control period on hardware (50 ms at 20 Hz): each step starts one period
     /// after the previous one. `None` for a simulated robot, whose time advances per command.
     pub period: Option<Duration>,
+    /// Where every step is logged (JSONL), if anywhere.
+    pub log: Option<RunLog>,
+    /// True while a motion session runs: a signal handler reads it to choose between ending
+    /// the session at the next period (motion) and exiting at once (nothing moves).
+    pub in_motion: Arc<AtomicBool>,
+}
+
+/// The per-step log of a run: one JSON object per line (`docs/RESULTS.md` lists the fields;
+/// `examples/plot_run.rs` draws it).
+#[derive(Debug)]
+pub struct RunLog {
+    path: String,
+    out: std::io::BufWriter<std::fs::File>,
+    t0: Instant,
+}
+
+/// One line of the [`RunLog`].
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LogLine {
+    /// Milliseconds since the log was opened, when the step started.
+    pub t_ms: f64,
+    /// What the line is: `step`, `home`, `recovery`, `watchdog`, `episode_start`, `episode_end`.
+    pub event: &'static str,
+    /// The episode's seed.
+    pub seed: u64,
+    /// Step index within the episode (or the motion).
+    pub step: usize,
+    /// Age of the frames when the arm command was judged, ms (capture → command).
+    pub capture_age_ms: Option<f64>,
+    /// Per-stage timing, ms.
+    pub timing: Option<StepTiming>,
+    /// The policy's action `[dx, dy, dz, gripper]` (normalised).
+    pub action: Option<[f32; 4]>,
+    /// The envelope's verdict: `pass`, `clamped`, `refused`, or `none` (nothing judged).
+    pub verdict: &'static str,
+    /// The violation clamped away or refused, in words.
+    pub violation: Option<String>,
+    /// The displacement sent to the arm, m.
+    pub sent_delta_m: Option<[f32; 3]>,
+    /// Measured TCP when the frames were taken, m.
+    pub tcp_m: Option<[f32; 3]>,
+    /// The arm controller's target then, m.
+    pub target_m: Option<[f32; 3]>,
+    /// Gripper closure (0 open, 1 closed), grasp flag.
+    pub gripper: Option<(f32, bool)>,
+    /// The gripper command sent (+1 close, -1 open), if one was.
+    pub gripper_cmd: Option<f32>,
+    /// A fault or outcome, in words.
+    pub note: Option<String>,
+}
+
+impl LogLine {
+    fn new(event: &'static str, seed: u64, step: usize) -> Self {
+        Self {
+            t_ms: 0.0,
+            event,
+            seed,
+            step,
+            capture_age_ms: None,
+            timing: None,
+            action: None,
+            verdict: "none",
+            violation: None,
+            sent_delta_m: None,
+            tcp_m: None,
+            target_m: None,
+            gripper: None,
+            gripper_cmd: None,
+            note: None,
+        }
+    }
+}
+
+impl RunLog {
+    /// Creates (truncates) `path`.
+    ///
+    /// # Errors
+    /// [`DeployError::Log`] when the file cannot be created.
+    pub fn create(path: &Path) -> Result<Self, DeployError> {
+        let err = |e: std::io::Error| DeployError::Log {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        };
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(err)?;
+        }
+        let file = std::fs::File::create(path).map_err(err)?;
+        Ok(Self {
+            path: path.display().to_string(),
+            out: std::io::BufWriter::new(file),
+            t0: Instant::now(),
+        })
+    }
+
+    /// Appends `line` (stamped now unless it carries a time) and flushes, so a crash loses
+    /// nothing written.
+    ///
+    /// # Errors
+    /// [`DeployError::Log`].
+    pub fn write(&mut self, mut line: LogLine) -> Result<(), DeployError> {
+        if line.t_ms == 0.0 {
+            line.t_ms = self.t0.elapsed().as_secs_f64() * 1e3;
+        }
+        let err = |m: String| DeployError::Log {
+            path: self.path.clone(),
+            message: m,
+        };
+        let text = serde_json::to_string(&line).map_err(|e| err(e.to_string()))?;
+        writeln!(self.out, "{text}")
+            .and_then(|()| self.out.flush())
+            .map_err(|e| err(e.to_string()))
+    }
+
+    /// Milliseconds since the log was opened.
+    pub fn elapsed_ms(&self) -> f64 {
+        self.t0.elapsed().as_secs_f64() * 1e3
+    }
 }
 
 /// What [`Rig::check`] found, before anything moves.
@@ -422,7 +590,7 @@ pub struct RigCheck {
     pub target_seen: Option<bool>,
 }
 
-/// What one step saw and did, for the strips.
+/// What one step saw and did, for the strips and the run log.
 #[derive(Debug, Clone)]
 pub struct StepRecord {
     /// The observation the policy saw (learned or true masks).
@@ -431,6 +599,8 @@ pub struct StepRecord {
     pub action: Action,
     /// Its timing.
     pub timing: StepTiming,
+    /// Its line of the run log (envelope verdict, measured and commanded TCP...).
+    pub log: LogLine,
 }
 
 /// One finished episode.
@@ -472,15 +642,54 @@ impl SimRig {
         strategy: docir_robot::LimitStrategy,
     ) -> Result<Self, docir_robot::SafetyError> {
         let envelope = docir_robot::SafetyEnvelope::new(robot.envelope_config(strategy))?;
-        Ok(Rig {
-            arm: SafeArm::new(robot.arm(), envelope, robot.clock()),
-            gripper: robot.gripper(),
-            base: robot.base_camera(),
-            wrist: robot.wrist_camera(),
-            max_step_m: robot.max_step_m(),
-            period: None,
-        })
+        Ok(Rig::new(
+            SafeArm::new(robot.arm(), envelope, robot.clock()),
+            robot.gripper(),
+            robot.base_camera(),
+            robot.wrist_camera(),
+            robot.max_step_m(),
+            None,
+        ))
     }
+}
+
+impl<A, C, G, B, W> Rig<A, C, G, B, W> {
+    /// A rig with no run log, nothing in motion.
+    pub fn new(
+        arm: SafeArm<A, C>,
+        gripper: G,
+        base: B,
+        wrist: W,
+        max_step_m: f32,
+        period: Option<Duration>,
+    ) -> Self {
+        Self {
+            arm,
+            gripper,
+            base,
+            wrist,
+            max_step_m,
+            period,
+            log: None,
+            in_motion: Arc::new(AtomicBool::new(false)),
+        }
+    }
+}
+
+fn arm_error<E: docir_robot::Error + core::fmt::Display>(e: E) -> DeployError {
+    DeployError::Arm {
+        kind: e.kind(),
+        message: format!("{e}"),
+    }
+}
+
+/// What commanding one action did.
+#[derive(Debug, Clone, Copy)]
+struct Commanded {
+    decision: Option<Decision>,
+    gripper: Option<f32>,
+    /// The envelope refused the stale observation: the arm held, nothing else was sent.
+    held: bool,
 }
 
 impl<A, C, G, B, W> Rig<A, C, G, B, W>
@@ -526,10 +735,7 @@ where
     }
 
     fn states(&mut self) -> Result<(ArmState, GripperState), DeployError> {
-        let arm = self.arm.state().map_err(|e| DeployError::Arm {
-            kind: e.kind(),
-            message: format!("{e}"),
-        })?;
+        let arm = self.arm.state().map_err(arm_error)?;
         let gripper = self
             .gripper
             .state()
@@ -537,25 +743,92 @@ where
         Ok((arm, gripper))
     }
 
-    fn command(&mut self, action: &Action) -> Result<(), DeployError> {
-        // The gripper first: an arm command may advance time (a simulated robot steps on it),
-        // and both halves of one action belong to the same control period.
-        self.gripper
-            .command(&GripperCommand::from_action(action.gripper))
-            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
-        let now = self.arm.now_us();
-        let cmd = EeDeltaCommand::from_action(action.delta, self.max_step_m, now);
-        self.arm
-            .command_ee_delta(&cmd)
-            .map_err(|e| DeployError::Arm {
-                kind: e.kind(),
-                message: format!("{e}"),
-            })
+    fn log(&mut self, line: LogLine) -> Result<(), DeployError> {
+        match self.log.as_mut() {
+            Some(l) => l.write(line),
+            None => Ok(()),
+        }
     }
 
-    /// Reads everything once and moves nothing: arm and gripper state, one frame per camera
-    /// (checked against the policy's frame size) and its segmentation. `--dry-run` on
-    /// hardware is exactly this.
+    /// Commands `action`, computed from frames captured at `captured_us` (the envelope's
+    /// clock) while the arm was in `state`. A non-finite action is refused whole; an
+    /// observation the envelope would refuse whatever the displacement (stale, arm outside,
+    /// target too far ahead) holds the arm and commands nothing else; only then does the
+    /// gripper act, before the arm (a simulated arm steps time on its command, and both
+    /// halves belong to one period).
+    fn command(
+        &mut self,
+        action: &Action,
+        state: &ArmState,
+        captured_us: u64,
+    ) -> Result<Commanded, DeployError> {
+        let a = action.to_array();
+        if !a.iter().all(|v| v.is_finite()) {
+            let _ = self.arm.hold();
+            return Err(DeployError::InvalidAction(a));
+        }
+        let cmd = EeDeltaCommand::from_action(action.delta, self.max_step_m, captured_us);
+        let now = self.arm.now_us();
+        if let Some(v) = self.arm.envelope().would_refuse(&cmd, state, now) {
+            self.arm.hold().map_err(arm_error)?;
+            if let Violation::Stale { .. } = v {
+                return Ok(Commanded {
+                    decision: Some(Decision::Refuse(v)),
+                    gripper: None,
+                    held: true,
+                });
+            }
+            return Err(arm_error(SafeArmError::<A::Error>::Safety(
+                SafetyError::Refused(v),
+            )));
+        }
+        let g = GripperCommand::from_action(action.gripper);
+        self.gripper
+            .command(&g)
+            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        let sent = self.arm.command_ee_delta(&cmd);
+        let decision = self.arm.last_decision();
+        match sent {
+            Ok(()) => Ok(Commanded {
+                decision,
+                gripper: Some(g.as_action()),
+                held: false,
+            }),
+            // Perception took too long between the check and the send: hold, go on.
+            Err(SafeArmError::Safety(SafetyError::Refused(Violation::Stale { .. }))) => {
+                Ok(Commanded {
+                    decision,
+                    gripper: Some(g.as_action()),
+                    held: true,
+                })
+            }
+            Err(e) => Err(arm_error(e)),
+        }
+    }
+
+    /// Runs `f` inside a motion session: motion control starts before it and always stops
+    /// after it, whatever `f` returned (a real controller records a communication violation
+    /// for a session left open).
+    ///
+    /// # Errors
+    /// `f`'s error, or the arm's if starting or stopping failed.
+    pub fn session<T>(
+        &mut self,
+        f: impl FnOnce(&mut Self) -> Result<T, DeployError>,
+    ) -> Result<T, DeployError> {
+        self.arm.start_motion().map_err(arm_error)?;
+        self.in_motion.store(true, Ordering::SeqCst);
+        let result = f(self);
+        let stopped = self.arm.stop_motion().map_err(arm_error);
+        self.in_motion.store(false, Ordering::SeqCst);
+        let value = result?;
+        stopped?;
+        Ok(value)
+    }
+
+    /// Reads everything once and moves nothing (motion control is not even started): arm
+    /// and gripper state, one frame per camera (checked against the policy's frame size) and
+    /// its segmentation. `--dry-run` on hardware is exactly this.
     ///
     /// # Errors
     /// Driver, camera and segmenter errors; [`DeployError::FrameSize`]; an unknown target.
@@ -595,8 +868,9 @@ where
     }
 
     /// Moves the TCP to `home` (metres, robot base frame) in envelope-sized steps, paced by
-    /// [`Rig::period`], the gripper opened first. Used between real episodes, to bring the arm
-    /// back to the pose training episodes start from; stops safely on any fault.
+    /// [`Rig::period`], the gripper opened first, in a motion session of its own. Used
+    /// between real episodes, to bring the arm back to the pose training episodes start
+    /// from; stops safely on any fault.
     ///
     /// # Errors
     /// Arm and gripper errors; [`DeployError::Interrupted`]; [`DeployError::Scene`] when
@@ -608,49 +882,89 @@ where
         max_steps: usize,
         interrupted: &dyn Fn() -> bool,
     ) -> Result<usize, DeployError> {
-        let mut run = || -> Result<usize, DeployError> {
-            self.gripper
-                .open()
-                .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        self.session(|rig| rig.go_home_in_session(home, tolerance_m, max_steps, interrupted))
+    }
+
+    fn go_home_in_session(
+        &mut self,
+        home: [f32; 3],
+        tolerance_m: f32,
+        max_steps: usize,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<usize, DeployError> {
+        self.gripper
+            .open()
+            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        let mut next_start = Instant::now();
+        for n in 0..=max_steps {
+            let (arm, _) = self.states()?;
+            let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
+            let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if dist <= tolerance_m {
+                return Ok(n);
+            }
+            if n == max_steps {
+                break;
+            }
+            if interrupted() {
+                return Err(DeployError::Interrupted);
+            }
+            if let Some(p) = self.period {
+                pace(&mut next_start, p);
+            }
+            // One envelope-sized step along the way (the envelope would clamp a longer one).
+            let step = self.max_step_m.min(dist);
+            let delta = d.map(|v| v / dist * step / self.max_step_m);
+            let now = self.arm.now_us();
+            let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
+            self.arm.command_ee_delta(&cmd).map_err(arm_error)?;
+            let mut line = LogLine::new("home", 0, n);
+            line.tcp_m = Some(arm.ee_pos);
+            line.target_m = arm.target_pos;
+            fill_verdict(&mut line, self.arm.last_decision());
+            self.log(line)?;
+        }
+        Err(DeployError::Scene(format!(
+            "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
+            home[0], home[1], home[2]
+        )))
+    }
+
+    /// Brings an arm that is outside the envelope back into it, slowly
+    /// ([`SafeArm::recovery_step`], `recovery_speed_mps`), in a motion session of its own.
+    /// Only when a person asked for it. Returns the periods it took.
+    ///
+    /// # Errors
+    /// Arm errors, a refused recovery step, [`DeployError::Interrupted`], or
+    /// [`DeployError::Scene`] when the box is not reached within `max_steps`.
+    pub fn recover_into_envelope(
+        &mut self,
+        max_steps: usize,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<usize, DeployError> {
+        self.session(|rig| {
             let mut next_start = Instant::now();
-            for n in 0..=max_steps {
-                let (arm, _) = self.states()?;
-                let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
-                let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-                if dist <= tolerance_m {
-                    return Ok(n);
-                }
-                if n == max_steps {
-                    break;
-                }
+            for n in 0..max_steps {
                 if interrupted() {
                     return Err(DeployError::Interrupted);
                 }
-                if let Some(p) = self.period {
+                if let Some(p) = rig.period {
                     pace(&mut next_start, p);
                 }
-                // One envelope-sized step along the way (the envelope would clamp a longer one).
-                let step = self.max_step_m.min(dist);
-                let delta = d.map(|v| v / dist * step / self.max_step_m);
-                let now = self.arm.now_us();
-                let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
-                self.arm
-                    .command_ee_delta(&cmd)
-                    .map_err(|e| DeployError::Arm {
-                        kind: e.kind(),
-                        message: format!("{e}"),
-                    })?;
+                let inside = rig.arm.recovery_step().map_err(arm_error)?;
+                let (arm, _) = rig.states()?;
+                let mut line = LogLine::new("recovery", 0, n);
+                line.tcp_m = Some(arm.ee_pos);
+                line.target_m = arm.target_pos;
+                rig.log(line)?;
+                if inside {
+                    return Ok(n);
+                }
             }
             Err(DeployError::Scene(format!(
-                "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
-                home[0], home[1], home[2]
+                "the envelope was not reached within {max_steps} recovery steps"
             )))
-        };
-        let result = run();
-        if result.is_err() {
-            let _ = self.safe_stop();
-        }
-        result
+        })
     }
 
     /// Stops safely: the arm holds its position, the gripper stays as it is. Errors here are
@@ -660,6 +974,8 @@ where
     }
 
     /// One control step: capture, segment, disentangle, act, command through the envelope.
+    /// The command carries the frames' capture time: if perception took longer than the
+    /// envelope's maximum age, the arm holds instead (the step is still recorded).
     ///
     /// # Errors
     /// Every fault; the caller stops the arm ([`Rig::safe_stop`]).
@@ -671,6 +987,7 @@ where
     ) -> Result<StepRecord, DeployError> {
         let t0 = Instant::now();
         let mut timing = StepTiming::default();
+        let captured_us = self.arm.now_us();
         let [mut base, mut wrist] = self.capture_sized(controller.frame_size())?;
         let (arm, gripper) = self.states()?;
         timing.capture_ms = ms(t0);
@@ -679,8 +996,12 @@ where
         let [sb, sw] = perception.segment([&base, &wrist])?;
         timing.segment_ms = ms(t);
         let target_index = perception.target_index(target)?;
-        let target_id = sb.id_map.objects().get(target_index).copied();
-        let seen = |s: &Segmented| target_id.is_some_and(|id| s.seg.contains(&id));
+        let seen = |s: &Segmented| {
+            s.id_map
+                .objects()
+                .get(target_index)
+                .is_some_and(|id| s.seg.contains(id))
+        };
         if !seen(&sb) && !seen(&sw) {
             return Err(DeployError::TargetNotSeen {
                 target: target.to_string(),
@@ -707,22 +1028,38 @@ where
         let action = controller.act(&obs, &mut timing)?;
 
         let t = Instant::now();
-        self.command(&action)?;
+        let done = self.command(&action, &arm, captured_us)?;
         timing.command_ms = ms(t);
         timing.total_ms = ms(t0);
+        let mut line = LogLine::new("step", 0, 0);
+        let now = self.arm.now_us();
+        line.capture_age_ms = Some(now.saturating_sub(captured_us) as f64 * 1e-3);
+        line.timing = Some(timing);
+        line.action = Some(action.to_array());
+        fill_verdict(&mut line, done.decision);
+        line.tcp_m = Some(arm.ee_pos);
+        line.target_m = arm.target_pos;
+        line.gripper = Some((gripper.position, gripper.grasped));
+        line.gripper_cmd = done.gripper;
+        if done.held {
+            line.note = Some("stale observation: the arm held".into());
+        }
         Ok(StepRecord {
             obs,
             action,
             timing,
+            log: line,
         })
     }
 
-    /// Runs one episode to success, failure, a fault or `max_steps`. A fault stops the arm
-    /// safely and ends the episode as failed; nothing panics.
+    /// Runs one episode to success, failure, a fault or `max_steps`, in a motion session of
+    /// its own that starts after [`Scene::reset`] (an operator lays out the scene with
+    /// nothing moving) and stops before [`Scene::verdict`]. The watchdog ticks every period.
+    /// A fault stops the arm safely and ends the episode as failed; nothing panics.
     ///
     /// # Errors
-    /// Only a failing [`Scene::reset`] (the episode could not start); everything after is
-    /// reported in the [`EpisodeReport`].
+    /// Only a failing [`Scene::reset`] (the episode could not start) or a run log that cannot
+    /// be written; everything else is reported in the [`EpisodeReport`].
     #[allow(clippy::too_many_arguments)]
     pub fn episode(
         &mut self,
@@ -745,6 +1082,66 @@ where
             timings: Vec::new(),
             records: Vec::new(),
         };
+        let mut start = LogLine::new("episode_start", seed, 0);
+        start.note = Some(target.clone());
+        self.log(start)?;
+        let ran = self.session(|rig| {
+            rig.run_steps(
+                scene,
+                perception,
+                controller,
+                &target,
+                max_steps,
+                record,
+                interrupted,
+                &mut report,
+            )
+        });
+        let decided = match ran {
+            Ok(decided) => decided,
+            Err(e) => {
+                if report.fault.is_none() {
+                    report.fault = Some(e.to_string());
+                }
+                true
+            }
+        };
+        if !decided && report.fault.is_none() {
+            // The step budget is spent; motion has stopped while the scene (an operator)
+            // judges.
+            match scene.verdict(max_steps) {
+                Ok(Outcome::Success) => report.success = true,
+                Ok(Outcome::Failed(why)) => report.fault = Some(why),
+                Ok(Outcome::Running) => {
+                    report.fault = Some(format!("not solved within {max_steps} steps"));
+                }
+                Err(e) => report.fault = Some(e.to_string()),
+            }
+        }
+        let mut end = LogLine::new("episode_end", seed, report.steps);
+        end.note = Some(if report.success {
+            "success".to_string()
+        } else {
+            report.fault.clone().unwrap_or_default()
+        });
+        self.log(end)?;
+        Ok(report)
+    }
+
+    /// The steps of [`Rig::episode`]; returns whether the outcome is decided (success, failure
+    /// or fault) before the budget ran out.
+    #[allow(clippy::too_many_arguments)]
+    fn run_steps(
+        &mut self,
+        scene: &mut dyn Scene,
+        perception: &mut dyn Perception,
+        controller: &mut Controller,
+        target: &str,
+        max_steps: usize,
+        record: bool,
+        interrupted: &dyn Fn() -> bool,
+        report: &mut EpisodeReport,
+    ) -> Result<bool, DeployError> {
         let stop = |rig: &mut Self, why: String| {
             let extra = rig.safe_stop();
             Some(match extra {
@@ -752,58 +1149,81 @@ where
                 None => why,
             })
         };
+        let seed = report.seed;
         let mut next_start = Instant::now();
-        for _ in 0..max_steps {
+        for n in 0..max_steps {
             if let Some(p) = self.period {
                 pace(&mut next_start, p);
             }
             if interrupted() {
                 report.fault = stop(self, DeployError::Interrupted.to_string());
-                return Ok(report);
+                return Ok(true);
             }
-            match self.step(perception, controller, &target) {
-                Ok(rec) => {
+            match self.arm.tick() {
+                Ok(true) => {
+                    let mut line = LogLine::new("watchdog", seed, n);
+                    line.note = Some("no fresh command within the watchdog time: held".into());
+                    self.log(line)?;
+                }
+                Ok(false) => {}
+                Err(e) => {
+                    report.fault = stop(self, arm_error(e).to_string());
+                    return Ok(true);
+                }
+            }
+            match self.step(perception, controller, target) {
+                Ok(mut rec) => {
                     report.steps += 1;
                     report.timings.push(rec.timing);
+                    rec.log.seed = seed;
+                    rec.log.step = n;
+                    self.log(rec.log.clone())?;
                     if record {
                         report.records.push(rec);
                     }
                 }
                 Err(e) => {
                     report.fault = stop(self, e.to_string());
-                    return Ok(report);
+                    return Ok(true);
                 }
             }
             match scene.outcome() {
                 Ok(Outcome::Running) => {}
                 Ok(Outcome::Success) => {
                     report.success = true;
-                    return Ok(report);
+                    return Ok(true);
                 }
                 Ok(Outcome::Failed(why)) => {
                     report.fault = Some(why);
-                    return Ok(report);
+                    return Ok(true);
                 }
                 Err(e) => {
                     report.fault = stop(self, e.to_string());
-                    return Ok(report);
+                    return Ok(true);
                 }
             }
         }
-        // The step budget is spent: hold still while the scene (an operator) judges.
+        // Hold still before the session ends.
         if let Some(e) = self.safe_stop() {
             report.fault = Some(e);
-            return Ok(report);
+            return Ok(true);
         }
-        match scene.verdict(max_steps) {
-            Ok(Outcome::Success) => report.success = true,
-            Ok(Outcome::Failed(why)) => report.fault = Some(why),
-            Ok(Outcome::Running) => {
-                report.fault = Some(format!("not solved within {max_steps} steps"));
-            }
-            Err(e) => report.fault = Some(e.to_string()),
+        Ok(false)
+    }
+}
+
+fn fill_verdict(line: &mut LogLine, decision: Option<Decision>) {
+    match decision {
+        Some(Decision::Move { delta, clamped }) => {
+            line.sent_delta_m = Some(delta);
+            line.verdict = if clamped.is_some() { "clamped" } else { "pass" };
+            line.violation = clamped.map(|v| v.to_string());
         }
-        Ok(report)
+        Some(Decision::Refuse(v)) => {
+            line.verdict = "refused";
+            line.violation = Some(v.to_string());
+        }
+        None => {}
     }
 }
 

@@ -4,12 +4,14 @@
 
 use candle_core::Device;
 use docir::deploy::{
-    Controller, DeployError, EpisodeReport, LearnedMasks, Outcome, Perception, Rig, Scene,
+    Controller, DeployError, EpisodeReport, LearnedMasks, Outcome, Perception, Rig, RunLog, Scene,
     Segmented, SimRig, SimScene, TrueMasks,
 };
 use docir::mask::IdMap;
 use docir::policy::{ActorCritic, Method, ObsSpec, PolicyConfig};
-use docir::robot::mock::{ArmTransaction, CameraTransaction, MockArm, MockCamera, MockGripper};
+use docir::robot::mock::{
+    ArmTransaction, CameraTransaction, GripperTransaction, MockArm, MockCamera, MockGripper,
+};
 use docir::robot::sim::{SimRobot, SimRobotConfig};
 use docir::robot::{
     Arm, ArmState, EeDeltaCommand, ErrorKind, Gripper, GripperCommand, LimitStrategy, ManualClock,
@@ -169,14 +171,14 @@ fn mock_rig(
     wrist: &MockCamera,
 ) -> Rig<MockArm, ManualClock, MockGripper, MockCamera, MockCamera> {
     let envelope = SafetyEnvelope::new(Default::default()).unwrap();
-    Rig {
-        arm: SafeArm::new(arm.clone(), envelope, ManualClock::default()),
-        gripper: gripper.clone(),
-        base: base.clone(),
-        wrist: wrist.clone(),
-        max_step_m: 0.025,
-        period: None,
-    }
+    Rig::new(
+        SafeArm::new(arm.clone(), envelope, ManualClock::default()),
+        gripper.clone(),
+        base.clone(),
+        wrist.clone(),
+        0.025,
+        None,
+    )
 }
 
 /// One 10-step episode of a tiny policy on the mock rig, the target seen everywhere.
@@ -345,7 +347,7 @@ fn per_view_segmenters_agree_on_one_thread_and_two() {
     seg_cfg.input_width = SIZE;
     seg_cfg.input_height = SIZE;
     let make = |seed| Segmenter::random(seg_cfg.clone(), seed, &Device::Cpu).unwrap();
-    let mut masks = LearnedMasks::per_view(make(1), make(2));
+    let mut masks = LearnedMasks::per_view(make(1), make(2)).unwrap();
     let two = masks.segment([&obs.base, &obs.wrist]).unwrap();
     masks.set_parallel(false);
     let one = masks.segment([&obs.base, &obs.wrist]).unwrap();
@@ -355,4 +357,261 @@ fn per_view_segmenters_agree_on_one_thread_and_two() {
         .segment([&obs.base, &obs.wrist])
         .unwrap();
     assert_eq!(shared[0], one[0]);
+}
+
+#[test]
+fn per_view_segmenters_with_other_class_lists_are_refused() {
+    let classes = docir::segment::sim_export::sim_class_list(&env_config().palette).unwrap();
+    let mut other = classes.clone();
+    other.class.swap(3, 4);
+    let make = |c| {
+        let mut cfg = SegmenterConfig::deploy_small(c);
+        cfg.input_width = SIZE;
+        cfg.input_height = SIZE;
+        Segmenter::random(cfg, 1, &Device::Cpu).unwrap()
+    };
+    let e = LearnedMasks::per_view(make(classes), make(other)).unwrap_err();
+    assert!(matches!(e, DeployError::ClassMismatch { .. }), "{e}");
+    assert!(e.to_string().contains("class 3"), "{e}");
+}
+
+/// Records the order of session, command and scene events of an arm.
+struct SessionArm {
+    inner: docir::robot::sim::SimArm,
+    events: std::rc::Rc<std::cell::RefCell<Vec<&'static str>>>,
+    in_session: bool,
+}
+
+impl docir::robot::ErrorType for SessionArm {
+    type Error = docir::robot::sim::SimRobotError;
+}
+
+impl Arm for SessionArm {
+    fn state(&mut self) -> Result<ArmState, Self::Error> {
+        self.inner.state()
+    }
+    fn command_ee_delta(&mut self, cmd: &EeDeltaCommand) -> Result<(), Self::Error> {
+        assert!(self.in_session, "commanded outside a motion session");
+        self.events.borrow_mut().push("command");
+        self.inner.command_ee_delta(cmd)
+    }
+    fn hold(&mut self) -> Result<(), Self::Error> {
+        self.inner.hold()
+    }
+    fn start_motion(&mut self) -> Result<(), Self::Error> {
+        self.in_session = true;
+        self.events.borrow_mut().push("start");
+        Ok(())
+    }
+    fn stop_motion(&mut self) -> Result<(), Self::Error> {
+        self.in_session = false;
+        self.events.borrow_mut().push("stop");
+        Ok(())
+    }
+}
+
+/// A scene that notes when it is asked to reset and to judge.
+struct NotingScene {
+    inner: SimScene,
+    events: std::rc::Rc<std::cell::RefCell<Vec<&'static str>>>,
+}
+
+impl Scene for NotingScene {
+    fn reset(&mut self, seed: u64) -> Result<String, DeployError> {
+        self.events.borrow_mut().push("reset");
+        self.inner.reset(seed)
+    }
+    fn outcome(&mut self) -> Result<Outcome, DeployError> {
+        Ok(Outcome::Running)
+    }
+    fn verdict(&mut self, _steps: usize) -> Result<Outcome, DeployError> {
+        self.events.borrow_mut().push("verdict");
+        Ok(Outcome::Failed("judged".into()))
+    }
+}
+
+#[test]
+fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_logged() {
+    let robot = sim_robot(0);
+    let events = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
+    let envelope = SafetyEnvelope::new(robot.envelope_config(LimitStrategy::Clamp)).unwrap();
+    let arm = SessionArm {
+        inner: robot.arm(),
+        events: events.clone(),
+        in_session: false,
+    };
+    let mut rig = Rig::new(
+        SafeArm::new(arm, envelope, robot.clock()),
+        robot.gripper(),
+        robot.base_camera(),
+        robot.wrist_camera(),
+        robot.max_step_m(),
+        None,
+    );
+    let dir = std::env::temp_dir().join(format!("docir-runlog-{}", std::process::id()));
+    let path = dir.join("run.jsonl");
+    rig.log = Some(RunLog::create(&path).unwrap());
+    let mut scene = NotingScene {
+        inner: SimScene::new(robot.clone()),
+        events: events.clone(),
+    };
+    let obs = robot.reset(4).unwrap();
+    let mut controller = tiny_controller(obs.id_map.num_objects());
+    let mut truth = TrueMasks::new(robot.clone());
+    let home = obs.proprio.ee_pos;
+    rig.go_home([home[0] + 0.03, home[1], home[2]], 0.005, 20, &|| false)
+        .unwrap();
+    assert!(!rig.in_motion.load(core::sync::atomic::Ordering::SeqCst));
+    let r = rig
+        .episode(&mut scene, &mut truth, &mut controller, 4, 6, false, &|| false)
+        .unwrap();
+    assert_eq!(r.steps, 6);
+    let ev = events.borrow().clone();
+    let first_cmd = ev.iter().position(|e| *e == "command").unwrap();
+    assert_eq!(&ev[..1], &["start"], "{ev:?}");
+    assert!(first_cmd > 0);
+    // go_home's session, then: reset (no motion), start, 6 commands, stop, verdict.
+    let reset = ev.iter().position(|e| *e == "reset").unwrap();
+    assert_eq!(ev[reset - 1], "stop", "{ev:?}");
+    assert_eq!(ev[reset + 1], "start", "{ev:?}");
+    assert_eq!(&ev[ev.len() - 2..], &["stop", "verdict"], "{ev:?}");
+    assert_eq!(ev[reset..].iter().filter(|e| **e == "command").count(), 6);
+    // The run log: one line per step with the envelope's verdict and both TCPs.
+    drop(rig);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let steps: Vec<_> = lines.iter().filter(|l| l["event"] == "step").collect();
+    assert_eq!(steps.len(), 6, "{text}");
+    for l in &steps {
+        assert!(["pass", "clamped"].contains(&l["verdict"].as_str().unwrap()), "{l}");
+        assert_eq!(l["tcp_m"].as_array().unwrap().len(), 3);
+        assert!(l["capture_age_ms"].as_f64().unwrap() >= 0.0);
+        assert!(l["timing"]["total_ms"].as_f64().unwrap() > 0.0);
+    }
+    assert!(lines.iter().any(|l| l["event"] == "home"));
+    assert_eq!(lines.last().unwrap()["event"], "episode_end");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A clock the test moves while the rig owns it.
+#[derive(Clone)]
+struct SharedClock(std::rc::Rc<std::cell::Cell<u64>>);
+impl docir::robot::Clock for SharedClock {
+    fn now_us(&mut self) -> u64 {
+        self.0.get()
+    }
+}
+
+/// True masks that take `delay_us` of the rig's clock to compute.
+struct SlowMasks {
+    inner: AllTarget,
+    clock: SharedClock,
+    delay_us: u64,
+}
+
+impl Perception for SlowMasks {
+    fn segment(&mut self, views: [&docir::sim::View; 2]) -> Result<[Segmented; 2], DeployError> {
+        let c = &self.clock.0;
+        c.set(c.get() + self.delay_us);
+        self.inner.segment(views)
+    }
+    fn target_index(&self, target: &str) -> Result<usize, DeployError> {
+        self.inner.target_index(target)
+    }
+}
+
+fn mock_rig_clocked(
+    arm: &MockArm,
+    gripper: &MockGripper,
+    cam: &MockCamera,
+    clock: &SharedClock,
+) -> Rig<MockArm, SharedClock, MockGripper, MockCamera, MockCamera> {
+    let envelope = SafetyEnvelope::new(Default::default()).unwrap();
+    Rig::new(
+        SafeArm::new(arm.clone(), envelope, clock.clone()),
+        gripper.clone(),
+        cam.clone(),
+        cam.clone(),
+        0.025,
+        None,
+    )
+}
+
+#[test]
+fn slow_perception_makes_the_arm_hold_and_commands_nothing_else() {
+    let at = ArmState {
+        ee_pos: [0.5, 0.0, 0.3],
+        ..Default::default()
+    };
+    let frame = |seq| CameraTransaction::solid(SIZE as u32, SIZE as u32, 90, 0, seq);
+    let clock = SharedClock(std::rc::Rc::new(std::cell::Cell::new(1_000_000)));
+    // Perception takes 150 ms > the 100 ms maximum command age: state, hold; no gripper.
+    let mut arm = MockArm::new(&[ArmTransaction::state(at), ArmTransaction::hold()]);
+    let mut gripper = MockGripper::new(&[GripperTransaction::state(Default::default())]);
+    let mut cam = MockCamera::new((SIZE as u32, SIZE as u32), &[frame(0), frame(1)]);
+    let mut rig = mock_rig_clocked(&arm, &gripper, &cam, &clock);
+    let mut slow = SlowMasks {
+        inner: AllTarget,
+        clock: clock.clone(),
+        delay_us: 150_000,
+    };
+    let rec = rig
+        .step(&mut slow, &mut tiny_controller(1), "cube_red")
+        .unwrap();
+    assert_eq!(rec.log.verdict, "refused", "{:?}", rec.log);
+    assert!(rec.log.violation.as_deref().unwrap().contains("stale"));
+    assert_eq!(rec.log.gripper_cmd, None);
+    assert!(rec.log.capture_age_ms.unwrap() >= 150.0);
+    assert!(arm.commands().is_empty());
+    arm.done();
+    gripper.done();
+    cam.done();
+}
+
+#[test]
+fn a_non_finite_policy_output_is_refused_before_the_gripper_moves() {
+    let at = ArmState {
+        ee_pos: [0.5, 0.0, 0.3],
+        ..Default::default()
+    };
+    let frame = |seq| CameraTransaction::solid(SIZE as u32, SIZE as u32, 90, 0, seq);
+    for bias in ["gripper.bias", "actor_mean.bias"] {
+        let clock = SharedClock(std::rc::Rc::new(std::cell::Cell::new(0)));
+        let mut arm = MockArm::new(&[ArmTransaction::state(at)]);
+        let mut gripper = MockGripper::new(&[GripperTransaction::state(Default::default())]);
+        let mut cam = MockCamera::new((SIZE as u32, SIZE as u32), &[frame(0), frame(1)]);
+        let mut rig = mock_rig_clocked(&arm, &gripper, &cam, &clock);
+        let mut controller = poisoned_controller(bias);
+        let e = rig
+            .step(&mut AllTarget, &mut controller, "cube_red")
+            .unwrap_err();
+        assert!(e.to_string().contains("not finite"), "{bias}: {e}");
+        assert!(arm.commands().is_empty());
+        arm.done();
+        gripper.done();
+        cam.done();
+    }
+}
+
+fn poisoned_controller(var: &str) -> Controller {
+    let obs = ObsSpec::new(Method::Docir, SIZE, SIZE, 1);
+    let cfg = PolicyConfig {
+        hidden: vec![32],
+        proprio_hidden: 16,
+        ..PolicyConfig::new(obs)
+    };
+    let net = ActorCritic::new(cfg, &Device::Cpu, 3).unwrap();
+    let (_, v) = net
+        .named_vars()
+        .into_iter()
+        .find(|(n, _)| n == var)
+        .unwrap();
+    let mut values = vec![0.0f32; v.elem_count()];
+    values[0] = f32::NAN;
+    v.set(&candle_core::Tensor::from_slice(&values, v.dims(), &Device::Cpu).unwrap())
+        .unwrap();
+    Controller::new(net).unwrap()
 }
