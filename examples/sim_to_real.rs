@@ -87,9 +87,26 @@ struct Args {
     /// candle device.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Hardware: the per-step JSONL log (default: OUT/run.jsonl); draw it with `plot_run`.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// Hardware: if the arm is outside the envelope, bring it back slowly (5 cm/s) after
+    /// confirmation, instead of refusing to start.
+    #[arg(long)]
+    recover_into_envelope: bool,
+    /// Hardware: only check the robot's flange → TCP transform (set in Desk) instead of
+    /// setting it to the training gripper's.
+    #[arg(long)]
+    tcp_check_only: bool,
+    /// Hardware: deadline of the connection to the arm, ms.
+    #[arg(long, default_value_t = 3000)]
+    connect_timeout_ms: u64,
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+/// True while a motion session runs (shared with the rig).
+static IN_MOTION: std::sync::LazyLock<std::sync::Arc<AtomicBool>> =
+    std::sync::LazyLock::new(|| std::sync::Arc::new(AtomicBool::new(false)));
 
 /// How the "real" robot differs from training.
 fn real_world(mut cfg: EnvConfig) -> EnvConfig {
@@ -108,8 +125,17 @@ fn main() -> Result<()> {
     let args = Args::parse();
     // Before candle or rayon start any thread pool.
     std::env::set_var("RAYON_NUM_THREADS", args.threads.max(1).to_string());
-    // Ctrl-C ends the current step's wait: the loop holds the arm and stops cleanly.
-    ctrlc::set_handler(|| INTERRUPTED.store(true, Ordering::Relaxed))?;
+    // Ctrl-C / SIGTERM: with motion running, the loop notices within a period, holds the arm
+    // and ends the session the proper way; with nothing moving (a prompt, loading, the dry
+    // run) there is nothing to stop, so the process ends at once.
+    ctrlc::set_handler(|| {
+        if IN_MOTION.load(Ordering::SeqCst) {
+            INTERRUPTED.store(true, Ordering::SeqCst);
+        } else {
+            eprintln!("interrupted; nothing was moving");
+            std::process::exit(130);
+        }
+    })?;
     let device = docir::policy::device(&args.device)?;
     let ckpt = docir::policy::checkpoint::load_config(&args.policy)
         .with_context(|| format!("loading the policy config in {}", args.policy.display()))?;
@@ -310,9 +336,9 @@ fn run_hardware(_: &Args, _: EnvConfig, _: &candle_core::Device) -> Result<()> {
 fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> Result<()> {
     use std::io::{BufRead, Write};
 
-    use docir::deploy::{resolve_target, OperatorScene};
+    use docir::deploy::{resolve_target, OperatorScene, RunLog};
     use docir::hardware::{connect_arm, open_camera, HwGripper};
-    use docir::robot::franka::FrankaConfig;
+    use docir::robot::franka::{FrankaConfig, TcpConfig, TcpMode};
     use docir::robot::robotiq::RobotiqConfig;
     use docir::robot::{SafeArm, SafetyEnvelope, StdClock};
 
@@ -344,9 +370,14 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         .cloned()
         .collect();
 
-    // The envelope and the start pose come from the training scene: the robot's base frame
-    // is the simulator's, with the table top at z = 0 (calibrate the cameras to match).
-    let sim = SimRobot::new(SimEnv::new(scene_cfg)?, SimRobotConfig::default(), 0)?;
+    // The envelope, the start pose and the TCP come from the training scene: the robot's
+    // base frame is the simulator's, with the table top at z = 0 (calibrate the cameras to
+    // match), and the TCP is the simulated gripper's.
+    let env = SimEnv::new(scene_cfg)?;
+    let flange_to_tcp = env.gripper().flange_to_tcp().to_homogeneous();
+    let mut f_t_ee = [0.0f64; 16];
+    f_t_ee.copy_from_slice(flange_to_tcp.as_slice());
+    let sim = SimRobot::new(env, SimRobotConfig::default(), 0)?;
     let home = sim.reset(0)?.proprio.ee_pos;
     let mut env_cfg = sim.envelope_config(LimitStrategy::ClampWithWarn);
     env_cfg.watchdog_us = 200_000;
@@ -362,20 +393,36 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         } else {
             docir::robot::franka::RealtimeConfig::Enforce
         },
+        tcp: TcpConfig {
+            f_t_ee,
+            mode: if args.tcp_check_only {
+                TcpMode::Check
+            } else {
+                TcpMode::Set
+            },
+        },
+        connect_timeout: core::time::Duration::from_millis(args.connect_timeout_ms),
         ..FrankaConfig::default()
     };
+    // Connecting moves nothing and starts no motion control.
     let arm = connect_arm(&ip, franka_cfg)?;
     let gripper = HwGripper::open(&gripper_spec, RobotiqConfig::default())?;
     let base = open_camera(&base_spec, w as u32, h as u32)?;
     let wrist = open_camera(&wrist_spec, w as u32, h as u32)?;
-    let mut rig = Rig {
-        arm: SafeArm::new(arm, envelope, StdClock::new()),
+    let mut rig = Rig::new(
+        SafeArm::new(arm, envelope, StdClock::new()),
         gripper,
         base,
         wrist,
-        max_step_m: sim.max_step_m(),
-        period: Some(core::time::Duration::from_millis(50)),
-    };
+        sim.max_step_m(),
+        Some(core::time::Duration::from_millis(50)),
+    );
+    rig.in_motion = IN_MOTION.clone();
+    let log_path = args
+        .log
+        .clone()
+        .unwrap_or_else(|| args.out.join("run.jsonl"));
+    rig.log = Some(RunLog::create(&log_path)?);
 
     let check = rig.check(&mut learned, &controller, target.as_deref())?;
     let names = |v: &[usize]| -> String {
@@ -385,7 +432,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
             .join(", ")
     };
     println!(
-        "arm TCP at ({:.3}, {:.3}, {:.3}) m: {}",
+        "arm TCP at ({:.3}, {:.3}, {:.3}) m: {}; robot-reported O_T_EE {:.3} m from the model's TCP",
         check.ee_pos[0],
         check.ee_pos[1],
         check.ee_pos[2],
@@ -393,7 +440,8 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
             "inside the envelope"
         } else {
             "OUTSIDE the envelope"
-        }
+        },
+        rig.arm.inner().reported_offset_m()
     );
     println!(
         "gripper: ready {}, position {:.2}, grasped {}",
@@ -412,25 +460,44 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
             }
         );
     }
-    if !check.inside_envelope {
-        bail!("the arm is outside the safety envelope; move it into the workspace by hand first");
-    }
     if args.dry_run {
-        println!("dry run: connected, read state, checked envelope and frames; nothing moved");
+        println!(
+            "dry run: connected, read state, checked envelope and frames; no motion control \
+             was started, nothing moved"
+        );
         return Ok(());
     }
-    if !args.yes {
-        print!(
-            "the arm will move to ({:.3}, {:.3}, {:.3}) and run {} episodes; type `yes` to go on: ",
-            home[0], home[1], home[2], args.episodes
-        );
+    let confirm = |question: &str| -> Result<()> {
+        if args.yes {
+            return Ok(());
+        }
+        print!("{question}; type `yes` to go on: ");
         std::io::stdout().flush()?;
         let mut line = String::new();
         std::io::stdin().lock().read_line(&mut line)?;
         if line.trim() != "yes" {
             bail!("not confirmed; nothing moved");
         }
+        Ok(())
+    };
+    if !check.inside_envelope {
+        if !args.recover_into_envelope {
+            bail!(
+                "the arm is outside the safety envelope: it will not be commanded. Move it into \
+                 the workspace by hand, or rerun with --recover-into-envelope"
+            );
+        }
+        confirm("the arm will move slowly (5 cm/s) back into the envelope")?;
+        let n = rig
+            .recover_into_envelope(2000, &interrupted)
+            .context("recovering into the envelope")?;
+        println!("back inside the envelope after {n} periods");
     }
+    confirm(&format!(
+        "the arm will move to ({:.3}, {:.3}, {:.3}) and run {} episodes",
+        home[0], home[1], home[2], args.episodes
+    ))?;
+    // Activation resets (and opens) an inactive gripper only: a held object stays held.
     rig.gripper
         .activate()
         .map_err(|e| anyhow::anyhow!("gripper activation: {e}"))?;
@@ -444,6 +511,8 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         },
         target,
     )?;
+    // Each motion (going home, an episode) runs in a session of its own: motion control is
+    // stopped whenever the operator is asked something or the run ends, however it ends.
     let result = run_episodes(
         &mut rig,
         "real",
@@ -454,9 +523,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         max_steps,
         Some(home),
     );
-    if let Some(e) = rig.safe_stop() {
-        eprintln!("{e}");
-    }
+    println!("per-step log: {}", log_path.display());
     let reports = result?;
     summarise(Some(&reports), None, args);
     Ok(())

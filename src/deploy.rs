@@ -875,6 +875,7 @@ where
     /// # Errors
     /// Arm and gripper errors; [`DeployError::Interrupted`]; [`DeployError::Scene`] when
     /// `home` is not reached within `max_steps` commands (e.g. it lies outside the envelope).
+    /// Every command is logged (event `move`).
     pub fn go_home(
         &mut self,
         home: [f32; 3],
@@ -895,10 +896,24 @@ where
         self.gripper
             .open()
             .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        self.move_to(home, tolerance_m, max_steps, interrupted, &mut |_| Ok(()))
+    }
+
+    /// Moves the TCP to `goal` in envelope-sized steps paced by [`Rig::period`] (a motion
+    /// session must run), calling `each_period` after every command. Returns the commands
+    /// it took.
+    pub(crate) fn move_to(
+        &mut self,
+        goal: [f32; 3],
+        tolerance_m: f32,
+        max_steps: usize,
+        interrupted: &dyn Fn() -> bool,
+        each_period: &mut dyn FnMut(&mut Self) -> Result<(), DeployError>,
+    ) -> Result<usize, DeployError> {
         let mut next_start = Instant::now();
         for n in 0..=max_steps {
             let (arm, _) = self.states()?;
-            let d = [0, 1, 2].map(|i| home[i] - arm.ee_pos[i]);
+            let d = [0, 1, 2].map(|i| goal[i] - arm.ee_pos[i]);
             let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
             if dist <= tolerance_m {
                 return Ok(n);
@@ -918,16 +933,41 @@ where
             let now = self.arm.now_us();
             let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
             self.arm.command_ee_delta(&cmd).map_err(arm_error)?;
-            let mut line = LogLine::new("home", 0, n);
+            let mut line = LogLine::new("move", 0, n);
             line.tcp_m = Some(arm.ee_pos);
             line.target_m = arm.target_pos;
             fill_verdict(&mut line, self.arm.last_decision());
             self.log(line)?;
+            each_period(self)?;
         }
         Err(DeployError::Scene(format!(
-            "home ({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
-            home[0], home[1], home[2]
+            "({:.3}, {:.3}, {:.3}) not reached within {max_steps} steps",
+            goal[0], goal[1], goal[2]
         )))
+    }
+
+    /// The arm's state now.
+    ///
+    /// # Errors
+    /// [`DeployError::Arm`].
+    pub fn arm_state(&mut self) -> Result<ArmState, DeployError> {
+        self.arm.state().map_err(arm_error)
+    }
+
+    /// One frame from each camera, at the cameras' own size.
+    ///
+    /// # Errors
+    /// [`DeployError::Camera`].
+    pub fn capture_frames(&mut self) -> Result<[docir_robot::Frame; 2], DeployError> {
+        let base = self.base.capture().map_err(|e| DeployError::Camera {
+            view: "base",
+            kind: e.kind(),
+        })?;
+        let wrist = self.wrist.capture().map_err(|e| DeployError::Camera {
+            view: "wrist",
+            kind: e.kind(),
+        })?;
+        Ok([base, wrist])
     }
 
     /// Brings an arm that is outside the envelope back into it, slowly

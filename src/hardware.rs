@@ -179,15 +179,28 @@ pub fn open_camera(spec: &str, width: u32, height: u32) -> Result<HwCamera, Hard
         spec: spec.to_string(),
         message,
     };
-    let source = if Path::new(spec).is_dir() {
-        CameraSource::Sequence(
-            ImageSequenceCamera::open(spec, 20.0, true).map_err(|e| err(e.to_string()))?,
-        )
-    } else {
-        open_device(spec).map_err(err)?
-    };
+    let source = open_camera_native(spec)?;
     ResizedCamera::new(source, width, height)
         .map_err(|e: ResizeError<CameraError>| err(e.to_string()))
+}
+
+/// Opens `spec` as [`open_camera`] does, at the camera's own resolution (data collection
+/// for annotation keeps every pixel).
+///
+/// # Errors
+/// [`HardwareError::Camera`] naming the spec.
+pub fn open_camera_native(spec: &str) -> Result<CameraSource, HardwareError> {
+    let err = |message: String| HardwareError::Camera {
+        spec: spec.to_string(),
+        message,
+    };
+    if Path::new(spec).is_dir() {
+        Ok(CameraSource::Sequence(
+            ImageSequenceCamera::open(spec, 20.0, true).map_err(|e| err(e.to_string()))?,
+        ))
+    } else {
+        open_device(spec).map_err(err)
+    }
 }
 
 #[cfg(feature = "v4l")]

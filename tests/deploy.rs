@@ -463,7 +463,15 @@ fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_
         .unwrap();
     assert!(!rig.in_motion.load(core::sync::atomic::Ordering::SeqCst));
     let r = rig
-        .episode(&mut scene, &mut truth, &mut controller, 4, 6, false, &|| false)
+        .episode(
+            &mut scene,
+            &mut truth,
+            &mut controller,
+            4,
+            6,
+            false,
+            &|| false,
+        )
         .unwrap();
     assert_eq!(r.steps, 6);
     let ev = events.borrow().clone();
@@ -486,12 +494,15 @@ fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_
     let steps: Vec<_> = lines.iter().filter(|l| l["event"] == "step").collect();
     assert_eq!(steps.len(), 6, "{text}");
     for l in &steps {
-        assert!(["pass", "clamped"].contains(&l["verdict"].as_str().unwrap()), "{l}");
+        assert!(
+            ["pass", "clamped"].contains(&l["verdict"].as_str().unwrap()),
+            "{l}"
+        );
         assert_eq!(l["tcp_m"].as_array().unwrap().len(), 3);
         assert!(l["capture_age_ms"].as_f64().unwrap() >= 0.0);
         assert!(l["timing"]["total_ms"].as_f64().unwrap() > 0.0);
     }
-    assert!(lines.iter().any(|l| l["event"] == "home"));
+    assert!(lines.iter().any(|l| l["event"] == "move"));
     assert_eq!(lines.last().unwrap()["event"], "episode_end");
     std::fs::remove_dir_all(&dir).unwrap();
 }
