@@ -87,7 +87,8 @@ struct Args {
     /// candle device.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Hardware: the per-step JSONL log (default: OUT/run.jsonl); draw it with `plot_run`.
+    /// The per-step JSONL log (hardware default: OUT/run.jsonl; simulation: none); draw it
+    /// with `plot_run`.
     #[arg(long)]
     log: Option<PathBuf>,
     /// Hardware: if the arm is outside the envelope, bring it back slowly (5 cm/s) after
@@ -185,6 +186,9 @@ fn run_sim(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device) -> R
     )?;
     let mut rig = SimRig::simulated(&robot, LimitStrategy::Clamp)
         .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+    if let Some(path) = &args.log {
+        rig.log = Some(docir::deploy::RunLog::create(path)?);
+    }
     let mut scene = SimScene::new(robot.clone());
     let mut truth = TrueMasks::new(robot.clone());
     let learned_reports = match learned.as_mut() {
