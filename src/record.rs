@@ -60,7 +60,7 @@ impl Sweep {
                 lo[i] = lo[i].max(area[i][0]);
                 hi[i] = hi[i].min(area[i][1]);
             }
-            if (0..2).any(|i| !(lo[i] <= hi[i])) {
+            if (0..2).any(|i| lo[i] > hi[i] || lo[i].is_nan() || hi[i].is_nan()) {
                 return Err(bad("the area does not overlap the envelope's box"));
             }
         }
@@ -76,13 +76,13 @@ impl Sweep {
             // Every other plane runs its lines in reverse, and every line alternates its
             // direction, so that consecutive waypoints are neighbours (a plane starts above
             // or below where the previous one ended).
-            let order: Vec<f32> = if l % 2 == 0 {
+            let order: Vec<f32> = if l.is_multiple_of(2) {
                 xs.clone()
             } else {
                 xs.iter().rev().copied().collect()
             };
             for &x in &order {
-                let forward = line_no % 2 == 0;
+                let forward = line_no.is_multiple_of(2);
                 line_no += 1;
                 let line: Vec<f32> = if forward {
                     ys.clone()
@@ -177,7 +177,7 @@ where
             let mut since = 0usize;
             rig.move_to(*w, 0.005, 400, interrupted, &mut |rig| {
                 since += 1;
-                if since % every == 0 {
+                if since.is_multiple_of(every) {
                     save(rig, i)
                 } else {
                     Ok(())

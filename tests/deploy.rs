@@ -378,7 +378,7 @@ fn per_view_segmenters_with_other_class_lists_are_refused() {
 /// Records the order of session, command and scene events of an arm.
 struct SessionArm {
     inner: docir::robot::sim::SimArm,
-    events: std::rc::Rc<std::cell::RefCell<Vec<&'static str>>>,
+    events: std::rc::Rc<core::cell::RefCell<Vec<&'static str>>>,
     in_session: bool,
 }
 
@@ -413,7 +413,7 @@ impl Arm for SessionArm {
 /// A scene that notes when it is asked to reset and to judge.
 struct NotingScene {
     inner: SimScene,
-    events: std::rc::Rc<std::cell::RefCell<Vec<&'static str>>>,
+    events: std::rc::Rc<core::cell::RefCell<Vec<&'static str>>>,
 }
 
 impl Scene for NotingScene {
@@ -433,7 +433,7 @@ impl Scene for NotingScene {
 #[test]
 fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_logged() {
     let robot = sim_robot(0);
-    let events = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
+    let events = std::rc::Rc::new(core::cell::RefCell::new(Vec::new()));
     let envelope = SafetyEnvelope::new(robot.envelope_config(LimitStrategy::Clamp)).unwrap();
     let arm = SessionArm {
         inner: robot.arm(),
@@ -509,7 +509,7 @@ fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_
 
 /// A clock the test moves while the rig owns it.
 #[derive(Clone)]
-struct SharedClock(std::rc::Rc<std::cell::Cell<u64>>);
+struct SharedClock(std::rc::Rc<core::cell::Cell<u64>>);
 impl docir::robot::Clock for SharedClock {
     fn now_us(&mut self) -> u64 {
         self.0.get()
@@ -558,7 +558,7 @@ fn slow_perception_makes_the_arm_hold_and_commands_nothing_else() {
         ..Default::default()
     };
     let frame = |seq| CameraTransaction::solid(SIZE as u32, SIZE as u32, 90, 0, seq);
-    let clock = SharedClock(std::rc::Rc::new(std::cell::Cell::new(1_000_000)));
+    let clock = SharedClock(std::rc::Rc::new(core::cell::Cell::new(1_000_000)));
     // Perception takes 150 ms > the 100 ms maximum command age: state, hold; no gripper.
     let mut arm = MockArm::new(&[ArmTransaction::state(at), ArmTransaction::hold()]);
     let mut gripper = MockGripper::new(&[GripperTransaction::state(Default::default())]);
@@ -590,7 +590,7 @@ fn a_non_finite_policy_output_is_refused_before_the_gripper_moves() {
     };
     let frame = |seq| CameraTransaction::solid(SIZE as u32, SIZE as u32, 90, 0, seq);
     for bias in ["gripper.bias", "actor_mean.bias"] {
-        let clock = SharedClock(std::rc::Rc::new(std::cell::Cell::new(0)));
+        let clock = SharedClock(std::rc::Rc::new(core::cell::Cell::new(0)));
         let mut arm = MockArm::new(&[ArmTransaction::state(at)]);
         let mut gripper = MockGripper::new(&[GripperTransaction::state(Default::default())]);
         let mut cam = MockCamera::new((SIZE as u32, SIZE as u32), &[frame(0), frame(1)]);

@@ -6,7 +6,7 @@
 //! one control period; motion control runs only between start_motion and stop_motion.
 #![cfg(feature = "franka")]
 
-use std::time::Duration;
+use core::time::Duration;
 
 use docir_robot::franka::{FrankaArm, FrankaArmError, OtgLoopback};
 use docir_robot::{
