@@ -44,6 +44,7 @@
 //! virtual time with an ideal arm whose *reported* `O_T_EE` is offset from its model frame,
 //! as franka-sim's is, so a driver that mixes the frames fails in CI.
 
+use core::sync::atomic::{AtomicU64, Ordering};
 use std::string::{String, ToString};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -291,8 +292,11 @@ pub struct FrankaLoop {
     model: Arc<Model>,
     control: Option<franka::CartesianTargetControl>,
     cfg: FrankaConfig,
-    /// Robot time of the last state seen and when (host) it was first seen.
-    last_seen: Option<(u64, Instant)>,
+    /// The host clock's zero for `last_state_us`.
+    epoch: Instant,
+    /// When (µs since `epoch`, host clock) the running loop last received a robot state:
+    /// stamped by the loop's observer on its own thread, every cycle.
+    last_state_us: Arc<AtomicU64>,
     /// The link was lost: the robot object is dead and recovery needs a new connection.
     link_lost: bool,
 }
@@ -323,7 +327,8 @@ impl FrankaLoop {
             model,
             control: None,
             cfg,
-            last_seen: None,
+            epoch: Instant::now(),
+            last_state_us: Arc::new(AtomicU64::new(0)),
             link_lost: false,
         };
         this.apply_tcp()?;
@@ -359,7 +364,16 @@ impl FrankaLoop {
         if self.cfg.tcp.mode == TcpMode::Set && transform_gap(&state.F_T_EE, &want) > 1e-6 {
             let ne_t_ee = mat_mul(&rigid_inverse(&state.F_T_NE), &want);
             self.call("set the end-effector frame", move |r| r.set_ee(ne_t_ee))?;
-            state = self.read_once()?;
+            // A state the robot sent just before it applied the setting can arrive after its
+            // reply (seen on franka-sim, about one connect in six): read again for a moment.
+            let until = Instant::now() + Duration::from_millis(100);
+            loop {
+                state = self.read_once()?;
+                if transform_gap(&state.F_T_EE, &want) <= 1e-4 || Instant::now() > until {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
         }
         let gap = transform_gap(&state.F_T_EE, &want);
         if gap > 1e-4 {
@@ -410,12 +424,19 @@ impl TargetLoop for FrankaLoop {
             return Ok(());
         }
         let robot = Arc::clone(&self.robot);
-        let options = self.cfg.options();
+        let (stamp, epoch) = (Arc::clone(&self.last_state_us), self.epoch);
+        let micros = move || u64::try_from(epoch.elapsed().as_micros()).unwrap_or(u64::MAX);
+        stamp.store(micros(), Ordering::Relaxed);
+        // The loop's observer runs on its thread for every state it receives: the state's
+        // age is then the time since the last one arrived, not since this side read it.
+        let options = self
+            .cfg
+            .options()
+            .with_observer(move |_, _| stamp.store(micros(), Ordering::Relaxed));
         let control = with_deadline("start motion control", self.cfg.call_timeout, move || {
             robot.start_cartesian_target_control(options)
         })?;
         self.control = Some(control);
-        self.last_seen = None;
         Ok(())
     }
 
@@ -424,20 +445,20 @@ impl TargetLoop for FrankaLoop {
     }
 
     fn snapshot(&mut self) -> Result<LoopSnapshot, LoopError> {
+        if self.link_lost {
+            // The abandoned loop still holds the robot until franka-rs's own 1 s UDP timeout:
+            // a read would block that long, and the robot object is dead anyway.
+            return Err(LoopError::Network(
+                "link lost: recover() reconnects".to_string(),
+            ));
+        }
         let Some(c) = self.control.as_ref() else {
             let s = self.read_once()?;
             return Ok(self.snap(&s, 0));
         };
         let s = c.state();
-        let now = Instant::now();
-        let since = match self.last_seen {
-            Some((t, at)) if t == s.time.as_millis() => at,
-            _ => {
-                self.last_seen = Some((s.time.as_millis(), now));
-                now
-            }
-        };
-        let age = u64::try_from(now.duration_since(since).as_micros()).unwrap_or(u64::MAX);
+        let now = u64::try_from(self.epoch.elapsed().as_micros()).unwrap_or(u64::MAX);
+        let age = now.saturating_sub(self.last_state_us.load(Ordering::Relaxed));
         Ok(self.snap(&s, age))
     }
 
