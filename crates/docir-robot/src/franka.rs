@@ -45,13 +45,14 @@
 //! as franka-sim's is, so a driver that mixes the frames fails in CI.
 
 use core::sync::atomic::{AtomicU64, Ordering};
+use core::time::Duration;
 use std::string::{String, ToString};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 /// Whether libfranka insists on a real-time kernel (re-exported for [`FrankaConfig::realtime`]).
 pub use franka::RealtimeConfig;
-use franka::{FrankaError, Frame, Model, OtgLimits, Robot, RobotState, TargetControlOptions};
+use franka::{Frame, FrankaError, Model, OtgLimits, Robot, RobotState, TargetControlOptions};
 
 use crate::envelope::Recover;
 use crate::error::{Error, ErrorKind, ErrorType};
@@ -281,7 +282,10 @@ fn rigid_inverse(m: &[f64; 16]) -> [f64; 16] {
 
 /// Largest element-wise difference of two transforms.
 fn transform_gap(a: &[f64; 16], b: &[f64; 16]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 /// The real loop: a `franka::Robot`, its model, and (while motion runs) the Cartesian target
@@ -538,9 +542,7 @@ impl Error for FrankaArmError {
             FrankaArmError::Reflex { .. } | FrankaArmError::Stopped => ErrorKind::DeviceFault,
             FrankaArmError::NotStarted => ErrorKind::NotReady,
             FrankaArmError::Network { .. } => ErrorKind::Disconnected,
-            FrankaArmError::TcpFrame(_) | FrankaArmError::Rejected(_) => {
-                ErrorKind::InvalidCommand
-            }
+            FrankaArmError::TcpFrame(_) | FrankaArmError::Rejected(_) => ErrorKind::InvalidCommand,
             FrankaArmError::Other(_) => ErrorKind::Other,
         }
     }
@@ -1031,7 +1033,9 @@ impl TargetLoop for OtgLoopback {
     fn target(&mut self) -> Result<[f64; 3], LoopError> {
         let l = self.lock();
         if !l.running {
-            return Err(LoopError::Rejected("motion control is not running".to_string()));
+            return Err(LoopError::Rejected(
+                "motion control is not running".to_string(),
+            ));
         }
         Ok(l.target)
     }

@@ -14,6 +14,8 @@ pub mod modbus;
 pub mod camera;
 #[cfg(feature = "std")]
 pub mod mock;
+#[cfg(feature = "std")]
+pub mod robotiq_peer;
 
 #[cfg(feature = "franka")]
 pub mod franka;

@@ -149,7 +149,12 @@ fn run(
             }
             Decision::Refuse(v) => {
                 if !in_band(&p) {
-                    prop_assert!(matches!(v, Violation::ArmOutside { .. }) || !s.delta.iter().all(|x| x.is_finite()) || s.age_us.unsigned_abs() > cfg.max_command_age_us, "{v:?}");
+                    prop_assert!(
+                        matches!(v, Violation::ArmOutside { .. })
+                            || !s.delta.iter().all(|x| x.is_finite())
+                            || s.age_us.unsigned_abs() > cfg.max_command_age_us,
+                        "{v:?}"
+                    );
                 }
                 if matches!(
                     v,

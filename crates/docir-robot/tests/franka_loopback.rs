@@ -121,7 +121,10 @@ fn zero_actions_hold_the_pose_despite_the_reported_frame_offset() {
         step(&mut arm, &lb, [0.0; 3]).unwrap();
     }
     let end = lb.position();
-    assert!(norm(&[end[0] - 0.45, end[1], end[2] - 0.3]) < 1e-9, "{end:?}");
+    assert!(
+        norm(&[end[0] - 0.45, end[1], end[2] - 0.3]) < 1e-9,
+        "{end:?}"
+    );
     assert!((arm.inner().reported_offset_m() - 0.107).abs() < 1e-9);
     // The state the envelope checks is the loop's frame, not the reported one.
     let s = arm.state().unwrap();
@@ -201,8 +204,15 @@ fn a_cut_link_is_a_network_error_within_one_period() {
     let e = step(&mut arm, &lb, [1.0, 0.0, 0.0]).unwrap_err();
     assert_eq!(e.kind(), ErrorKind::Disconnected, "{e}");
     let text = e.to_string();
-    assert!(text.contains("loopback") && text.contains("link lost"), "{text}");
-    assert_eq!(lb.targets().len(), 1, "nothing sent after the link was lost");
+    assert!(
+        text.contains("loopback") && text.contains("link lost"),
+        "{text}"
+    );
+    assert_eq!(
+        lb.targets().len(),
+        1,
+        "nothing sent after the link was lost"
+    );
     assert!(!lb.trace().is_empty());
 }
 

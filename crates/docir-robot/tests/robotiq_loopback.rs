@@ -1,15 +1,17 @@
-//! The Robotiq driver end to end against a Modbus RTU responder on 127.0.0.1, written here:
-//! a simulated 2F gripper that activates, moves, detects an object, and misbehaves on demand.
+//! The Robotiq driver end to end against a Modbus RTU responder on 127.0.0.1: the crate's
+//! simulated 2F gripper (`robotiq_peer`) that activates, moves, detects an object, and here
+//! misbehaves on demand.
 #![cfg(feature = "robotiq")]
 
 use core::time::Duration;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::net::{TcpListener, TcpStream};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
-use docir_robot::modbus::{self, ActivationStatus, ObjectStatus, RobotiqStatus};
+use docir_robot::modbus::{self, ObjectStatus};
 use docir_robot::robotiq::{Robotiq2F, RobotiqConfig, RobotiqError};
+use docir_robot::robotiq_peer::{read_request, RegisterModel};
 use docir_robot::{Error, ErrorKind, Gripper, GripperCommand};
 
 /// What the responder does with the `n`-th request (0-based) it receives.
@@ -29,103 +31,6 @@ enum Fault {
     Gflt(u8),
 }
 
-struct Sim {
-    activated: bool,
-    activation_polls: u32,
-    go_to: bool,
-    target: u8,
-    position: u8,
-    /// An object between the fingers stops a closing motion at this position.
-    object_at: Option<u8>,
-    fault: u8,
-}
-
-impl Sim {
-    fn new(object_at: Option<u8>) -> Self {
-        Self {
-            activated: false,
-            activation_polls: 0,
-            go_to: false,
-            target: 0,
-            position: 0,
-            object_at,
-            fault: 0,
-        }
-    }
-
-    fn write(&mut self, regs: &[u8]) {
-        let act = regs[0] & 1 != 0;
-        if act && !self.activated {
-            self.activation_polls = 0;
-        }
-        self.activated = act;
-        self.go_to = regs[0] & 0x08 != 0;
-        self.target = regs[3];
-        if !act {
-            self.fault = 0;
-        }
-    }
-
-    /// One status read: activation advances, fingers move 40 counts per read.
-    fn status(&mut self) -> RobotiqStatus {
-        let activation = if !self.activated {
-            ActivationStatus::Reset
-        } else if self.activation_polls < 2 {
-            self.activation_polls += 1;
-            ActivationStatus::InProgress
-        } else {
-            ActivationStatus::Complete
-        };
-        let mut object = ObjectStatus::AtTarget;
-        if self.go_to && activation == ActivationStatus::Complete {
-            let stop = match self.object_at {
-                Some(o) if self.target > o => o,
-                _ => self.target,
-            };
-            if self.position < stop {
-                self.position = self.position.saturating_add(40).min(stop);
-            } else if self.position > stop {
-                self.position = self.position.saturating_sub(40).max(stop);
-            }
-            object = if self.position != stop {
-                ObjectStatus::Moving
-            } else if stop != self.target {
-                ObjectStatus::ContactClosing
-            } else {
-                ObjectStatus::AtTarget
-            };
-        }
-        RobotiqStatus {
-            activated: self.activated,
-            go_to: self.go_to,
-            activation,
-            object,
-            fault: self.fault,
-            controller_fault: 0,
-            requested_position: self.target,
-            position: self.position,
-            current: 0,
-        }
-    }
-}
-
-/// Reads one request frame (FC 16: 7 + n + 2 bytes; FC 3/4: 8 bytes).
-fn read_request(s: &mut TcpStream) -> Option<Vec<u8>> {
-    let mut frame = vec![0u8; 2];
-    s.read_exact(&mut frame).ok()?;
-    let total = if frame[1] == 0x10 {
-        frame.resize(7, 0);
-        s.read_exact(&mut frame[2..7]).ok()?;
-        7 + usize::from(frame[6]) + 2
-    } else {
-        8
-    };
-    let mut rest = vec![0u8; total - frame.len()];
-    s.read_exact(&mut rest).ok()?;
-    frame.extend_from_slice(&rest);
-    Some(frame)
-}
-
 /// Serves one connection; `faults(n)` picks the behaviour for request `n`. The thread ends
 /// when the client disconnects, on `Drop`, or after 5 s of silence.
 fn serve(object_at: Option<u8>, faults: fn(usize) -> Fault) -> (String, JoinHandle<usize>) {
@@ -134,7 +39,7 @@ fn serve(object_at: Option<u8>, faults: fn(usize) -> Fault) -> (String, JoinHand
     let h = std::thread::spawn(move || {
         let (mut s, _) = listener.accept().unwrap();
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        let mut sim = Sim::new(object_at);
+        let mut sim = RegisterModel::new(object_at);
         let mut n = 0;
         while let Some(req) = read_request(&mut s) {
             let fault = faults(n);
@@ -236,7 +141,10 @@ fn an_active_gripper_is_not_reset_by_activate() {
     let mut again = Robotiq2F::new(stream, cfg());
     again.activate().unwrap();
     let st = again.state().unwrap();
-    assert!(st.grasped && st.ready, "the held object was dropped: {st:?}");
+    assert!(
+        st.grasped && st.ready,
+        "the held object was dropped: {st:?}"
+    );
     drop(again);
     h.join().unwrap();
 }
@@ -391,4 +299,22 @@ fn unreachable_port_is_an_open_error() {
     };
     let e = Robotiq2F::connect_tcp(&addr, cfg()).unwrap_err();
     assert_eq!(e.kind(), ErrorKind::Disconnected, "{e}");
+}
+
+#[test]
+fn the_peer_keeps_its_state_across_connections() {
+    use docir_robot::robotiq_peer::RobotiqPeer;
+    let peer = RobotiqPeer::spawn(RegisterModel::new(Some(120))).unwrap();
+    let mut g = Robotiq2F::connect_tcp(peer.addr(), cfg()).unwrap();
+    g.activate().unwrap();
+    g.close().unwrap();
+    g.wait_motion(Duration::from_secs(2)).unwrap();
+    drop(g);
+    // The next program finds it active and holding: activate() does not reset it.
+    let mut g = Robotiq2F::connect_tcp(peer.addr(), cfg()).unwrap();
+    g.activate().unwrap();
+    let st = g.state().unwrap();
+    assert!(st.grasped && st.ready, "{st:?}");
+    assert_eq!(peer.model().activations, 1);
+    assert_eq!(peer.model().position, 120);
 }
