@@ -160,6 +160,8 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
     let sim = SimRobot::new(env, SimRobotConfig::default(), 0)?;
     let envelope = SafetyEnvelope::new(sim.envelope_config(LimitStrategy::ClampWithWarn))
         .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+    // franka-rs's deviation guard (a sphere around the session's start) encloses the box.
+    let max_deviation_m = f64::from(envelope.effective_box().diagonal_m()) + 0.05;
     let arm = connect_arm(
         &need(&args.arm_ip, "--arm-ip IP")?,
         FrankaConfig {
@@ -172,6 +174,7 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
                 f_t_ee,
                 mode: TcpMode::Set,
             },
+            max_deviation_m,
             ..FrankaConfig::default()
         },
     )?;

@@ -102,6 +102,10 @@ struct Args {
     /// Hardware: deadline of the connection to the arm, ms.
     #[arg(long, default_value_t = 3000)]
     connect_timeout_ms: u64,
+    /// Hardware: a robot state older than this is a lost link, ms (20: the controller's own
+    /// tolerance of lost 1 kHz cycles; raise it only for simulators on a loaded machine).
+    #[arg(long, default_value_t = 20)]
+    max_state_age_ms: u64,
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -388,6 +392,9 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     env_cfg.max_command_age_us = 100_000;
     let envelope =
         SafetyEnvelope::new(env_cfg).map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+    // franka-rs's deviation guard is a sphere around where each motion session starts; the
+    // envelope's box is the workspace limit, so the sphere encloses the whole box.
+    let max_deviation_m = f64::from(envelope.effective_box().diagonal_m()) + 0.05;
 
     let (w, h) = controller.frame_size();
     println!("connecting: arm {ip}, gripper {gripper_spec}, cameras {base_spec} / {wrist_spec}");
@@ -406,6 +413,8 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
             },
         },
         connect_timeout: core::time::Duration::from_millis(args.connect_timeout_ms),
+        max_state_age: core::time::Duration::from_millis(args.max_state_age_ms),
+        max_deviation_m,
         ..FrankaConfig::default()
     };
     // Connecting moves nothing and starts no motion control.

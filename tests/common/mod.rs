@@ -126,6 +126,20 @@ impl Sim {
         }
     }
 
+    /// Waits up to `within` for `needle` to show `n` times in the log.
+    pub fn wait_for_log_count(&self, needle: &str, n: usize, within: Duration) -> bool {
+        let end = Instant::now() + within;
+        loop {
+            if self.log().matches(needle).count() >= n {
+                return true;
+            }
+            if Instant::now() > end {
+                return false;
+            }
+            thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     pub fn signal(&self, sig: &str) {
         let ok = Command::new("kill")
             .args([sig, &self.child.id().to_string()])

@@ -14,9 +14,11 @@
 //!    `max_speed_mps`, however fast commands arrive.
 //! 3. `t ∈ B` whenever `a ∈ B`; an anchor in the tolerance band around `B` (below) only
 //!    yields targets no farther outside.
-//! 4. `|t − p| ≤ max_lead_m`: the target never runs farther ahead of the measured arm than
-//!    this, so an arm slower than the commands, or a frame error between target and
-//!    measurement, cannot accumulate into a runaway.
+//! 4. `|t − p| ≤ max_lead_m` whenever `|a − p| ≤ max_lead_m`: the target never runs
+//!    farther ahead of the measured arm than this, so an arm slower than the commands, or a
+//!    frame error between target and measurement, cannot accumulate into a runaway. A target
+//!    already further ahead (the arm fell behind) is only walked back towards the arm; one
+//!    more than twice as far is refused ([`Violation::Lead`]: the arm does not follow).
 //!
 //! The box is never widened. An arm measured outside `B` by more than `position_tolerance_m`
 //! (sensor noise and tracking error at the boundary) is *not commanded at all*: every command
@@ -31,8 +33,9 @@
 //! e   = e · σ,  σ = max{σ ∈ [0, 1] : |a + σe − p| ≤ max_lead_m}
 //! ```
 //! Both scalings move `t` towards `a` along a segment, which stays in the box (convex, and it
-//! contains `a`) and in the lead ball around `p` (convex, contains `a`: a larger lead is
-//! refused as [`Violation::Lead`]). [`LimitStrategy::Error`] refuses (and holds) any command
+//! contains `a`) and in the lead ball around `p` (convex, contains `a`). When `a` itself
+//! leads by more than `max_lead_m`, the request is ignored and `t` moves from `a` towards
+//! the box point nearest `p`, by at most the step limit. [`LimitStrategy::Error`] refuses (and holds) any command
 //! that would need clamping.
 //!
 //! # Watchdog
@@ -61,6 +64,16 @@ impl Workspace {
     /// Whether `p` lies inside (boundary included).
     pub fn contains(&self, p: &Vec3) -> bool {
         (0..3).all(|i| p[i] >= self.min[i] && p[i] <= self.max[i])
+    }
+
+    /// The length of the box's diagonal, m (a sphere of this radius around any point of the
+    /// box encloses it).
+    pub fn diagonal_m(&self) -> f32 {
+        norm(&[
+            self.max[0] - self.min[0],
+            self.max[1] - self.min[1],
+            self.max[2] - self.min[2],
+        ])
     }
 
     /// Whether the box is well formed (finite, `min ≤ max` on every axis).
@@ -414,7 +427,7 @@ impl SafetyEnvelope {
             violation = Some(Violation::OutsideWorkspace { target: requested });
         }
         let lead = dist(&requested, &p);
-        if lead > self.cfg.max_lead_m {
+        if lead > self.cfg.max_lead_m && lead > dist(&a, &p) {
             violation = Some(Violation::Lead { lead_m: lead });
         }
         if requested_m > allowed {
@@ -477,8 +490,10 @@ impl SafetyEnvelope {
         if let Some(v) = self.arm_outside(&p, &a) {
             return Some(v);
         }
+        // A lead up to twice the limit is walked back by clamping; more is a frame error or
+        // an arm that does not follow at all.
         let lead_m = dist(&a, &p);
-        (lead_m > self.cfg.max_lead_m).then_some(Violation::Lead { lead_m })
+        (lead_m > 2.0 * self.cfg.max_lead_m).then_some(Violation::Lead { lead_m })
     }
 
     /// The box grown by the position tolerance: where a *measured* position may lie.
@@ -526,10 +541,24 @@ impl SafetyEnvelope {
                 *v *= s;
             }
         }
-        // Largest σ with |w + σe| ≤ L, w = a − p (|w| ≤ L was checked).
         let w = [a[0] - p[0], a[1] - p[1], a[2] - p[2]];
-        let t = [w[0] + e[0], w[1] + e[1], w[2] + e[2]];
         let l = self.cfg.max_lead_m;
+        let lead = norm(&w);
+        if lead > l {
+            // The arm lags more than the lead allows: walk the target back towards the box
+            // point nearest the arm (the distance to the arm shrinks all along that segment,
+            // which stays in the box), ignoring the request until the arm has caught up.
+            let q = [0, 1, 2].map(|i| p[i].clamp(b.min[i].min(a[i]), b.max[i].max(a[i])));
+            let back = [q[0] - a[0], q[1] - a[1], q[2] - a[2]];
+            let n = norm(&back);
+            if n == 0.0 {
+                return [0.0; 3];
+            }
+            let step = allowed.min(lead - l * (1.0 - 1e-5)).min(n) * (1.0 - 1e-6);
+            return back.map(|v| v / n * step);
+        }
+        // Largest σ with |w + σe| ≤ L, w = a − p.
+        let t = [w[0] + e[0], w[1] + e[1], w[2] + e[2]];
         if norm(&t) > l {
             let ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
             let we = w[0] * e[0] + w[1] * e[1] + w[2] * e[2];
@@ -549,7 +578,7 @@ impl SafetyEnvelope {
     ///
     /// # Errors
     /// The violation when the state is not finite, or the target already leads by more
-    /// than `max_lead_m` (the arm is not following).
+    /// than twice `max_lead_m` (the arm is not following).
     pub fn recovery_delta(
         &mut self,
         state: &ArmState,
@@ -564,7 +593,7 @@ impl SafetyEnvelope {
             return Ok(None);
         }
         let lead = dist(&a, &p);
-        if lead > self.cfg.max_lead_m {
+        if lead > 2.0 * self.cfg.max_lead_m {
             return Err(Violation::Lead { lead_m: lead });
         }
         let mut goal = [0.0f32; 3];
@@ -957,10 +986,18 @@ mod tests {
         };
         assert!(matches!(clamped, Some(Violation::Lead { .. })));
         assert!(delta[2] > 0.009 && delta[2] <= 0.01, "{delta:?}");
-        // More than 5 cm ahead: refused.
+        // 6 cm ahead (the arm fell behind): whatever is asked, the target walks back.
         s.target_pos = Some([0.5, 0.0, 0.36]);
+        let Decision::Move { delta, .. } =
+            e.filter(&EeDeltaCommand::new([0.0, 0.0, 0.03], 50_000), &s, 50_000)
+        else {
+            panic!("expected a move")
+        };
+        assert!(delta[2] < -0.009 && delta[2] >= -0.0101, "{delta:?}");
+        // More than 10 cm ahead: the arm does not follow; refused.
+        s.target_pos = Some([0.5, 0.0, 0.41]);
         assert!(matches!(
-            e.filter(&EeDeltaCommand::new([0.0; 3], 50_000), &s, 50_000),
+            e.filter(&EeDeltaCommand::new([0.0; 3], 100_000), &s, 100_000),
             Decision::Refuse(Violation::Lead { .. })
         ));
     }

@@ -30,7 +30,8 @@ struct Step {
     age_us: i64,
     /// A disturbance added to the measured pose (the arm not following exactly).
     disturbance: Vec3,
-    /// How far behind its controller's target the arm lags this step (fraction of the step).
+    /// How much of the way to its controller's target the arm does *not* cover this step
+    /// (0: it arrives; 1: it does not move, and the lead builds up).
     lag: f32,
 }
 
@@ -40,7 +41,7 @@ fn step() -> impl Strategy<Value = Step> {
         prop_oneof![4 => 40_000u64..60_000, 2 => 0u64..10_000, 1 => 60_000u64..1_000_000],
         prop_oneof![8 => 0i64..50_000, 1 => 100_001i64..10_000_000, 1 => -10_000_000i64..-100_001],
         [-0.002f32..0.002, -0.002f32..0.002, -0.002f32..0.002],
-        prop_oneof![2 => Just(0.0f32), 1 => 0.0f32..1.0],
+        prop_oneof![2 => Just(0.0f32), 1 => 0.0f32..1.0, 1 => Just(1.0f32)],
     )
         .prop_map(|(delta, gap_us, age_us, disturbance, lag)| Step {
             delta,
@@ -136,16 +137,22 @@ fn run(
                 if b.contains(&a) {
                     prop_assert!(b.contains(&t), "target {t:?} left the box from {a:?}");
                 }
-                let lead = [t[0] - p[0], t[1] - p[1], t[2] - p[2]];
-                prop_assert!(
-                    norm(&lead) <= f64::from(cfg.max_lead_m) + 1e-6,
-                    "target {t:?} leads {p:?} by {}",
-                    norm(&lead)
-                );
+                let lead = norm(&[t[0] - p[0], t[1] - p[1], t[2] - p[2]]);
+                let before = norm(&[a[0] - p[0], a[1] - p[1], a[2] - p[2]]);
+                let limit = f64::from(cfg.max_lead_m);
+                if before <= limit {
+                    prop_assert!(lead <= limit + 1e-6, "target {t:?} leads {p:?} by {lead}");
+                } else {
+                    prop_assert!(
+                        lead <= before + f64::from(tol),
+                        "a lagging arm's lead grew: {before} -> {lead}"
+                    );
+                }
                 last_emit = Some(now);
                 target = t;
-                // The arm follows, slightly off and possibly lagging.
-                p = [0, 1, 2].map(|i| t[i] - s.lag * e[i] + s.disturbance[i]);
+                // The arm follows, slightly off and possibly lagging behind.
+                let k = if tracking { 1.0 - s.lag } else { 1.0 };
+                p = [0, 1, 2].map(|i| p[i] + k * (t[i] - p[i]) + s.disturbance[i]);
             }
             Decision::Refuse(v) => {
                 if !in_band(&p) {
