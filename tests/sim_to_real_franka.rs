@@ -315,7 +315,12 @@ fn a_whole_episode_stays_in_the_envelope_and_ends_every_session_cleanly() {
     assert_eq!(clean_finishes(&sim), 2, "{}", sim.log());
     assert_no_violation(&sim);
     assert_eq!(gripper.model().activations, 1);
-    std::fs::remove_dir_all(dir).unwrap();
+    // DOCIR_KEEP_RUN=1 keeps the folder (the run log for `plot_run`).
+    if std::env::var_os("DOCIR_KEEP_RUN").is_none() {
+        std::fs::remove_dir_all(dir).unwrap();
+    } else {
+        println!("kept {}", dir.display());
+    }
 }
 
 fn interrupt_mid_episode(sig: &str, tag: &str) {
