@@ -63,6 +63,9 @@ struct Args {
     /// Hardware: do not ask for confirmation before the first motion.
     #[arg(long)]
     yes: bool,
+    /// The per-period JSONL log of the motion (`plot_run` draws it).
+    #[arg(long)]
+    log: Option<PathBuf>,
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -113,6 +116,9 @@ fn main() -> Result<()> {
             robot.reset(args.seed)?;
             let mut rig = SimRig::simulated(&robot, LimitStrategy::Clamp)
                 .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+            if let Some(p) = &args.log {
+                rig.log = Some(docir::deploy::RunLog::create(p)?);
+            }
             let waypoints = sweep.waypoints(&rig.arm.envelope().effective_box())?;
             println!("{} waypoints", waypoints.len());
             record(&mut rig, &waypoints, args.every, &args.out, &interrupted)?
@@ -193,6 +199,9 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
         Some(core::time::Duration::from_millis(50)),
     );
     rig.in_motion = IN_MOTION.clone();
+    if let Some(p) = &args.log {
+        rig.log = Some(docir::deploy::RunLog::create(p)?);
+    }
     let b = rig.arm.envelope().effective_box();
     let now = rig.arm_state()?.ee_pos;
     if !b.contains(&now) {

@@ -868,7 +868,7 @@ where
     }
 
     /// Moves the TCP to `home` (metres, robot base frame) in envelope-sized steps, paced by
-    /// [`Rig::period`], the gripper opened first, in a motion session of its own. Used
+    /// [`Rig::period`], in a motion session of its own started once the gripper is open. Used
     /// between real episodes, to bring the arm back to the pose training episodes start
     /// from; stops safely on any fault.
     ///
@@ -883,20 +883,11 @@ where
         max_steps: usize,
         interrupted: &dyn Fn() -> bool,
     ) -> Result<usize, DeployError> {
-        self.session(|rig| rig.go_home_in_session(home, tolerance_m, max_steps, interrupted))
-    }
-
-    fn go_home_in_session(
-        &mut self,
-        home: [f32; 3],
-        tolerance_m: f32,
-        max_steps: usize,
-        interrupted: &dyn Fn() -> bool,
-    ) -> Result<usize, DeployError> {
+        // The gripper opens before motion control starts.
         self.gripper
             .open()
             .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
-        self.move_to(home, tolerance_m, max_steps, interrupted, &mut |_| Ok(()))
+        self.session(|rig| rig.move_to(home, tolerance_m, max_steps, interrupted, &mut |_| Ok(())))
     }
 
     /// Moves the TCP to `goal` in envelope-sized steps paced by [`Rig::period`] (a motion
@@ -913,9 +904,8 @@ where
         let mut next_start = Instant::now();
         for n in 0..=max_steps {
             let (arm, _) = self.states()?;
-            let d = [0, 1, 2].map(|i| goal[i] - arm.ee_pos[i]);
-            let dist = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-            if dist <= tolerance_m {
+            let norm = |d: &[f32; 3]| d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            if norm(&[0, 1, 2].map(|i| goal[i] - arm.ee_pos[i])) <= tolerance_m {
                 return Ok(n);
             }
             if n == max_steps {
@@ -927,9 +917,19 @@ where
             if let Some(p) = self.period {
                 pace(&mut next_start, p);
             }
-            // One envelope-sized step along the way (the envelope would clamp a longer one).
+            // Steps move the controller's target (the anchor), so they are measured from it:
+            // measured from the lagging arm they would overshoot and circle the goal.
+            let a = arm.anchor();
+            let d = [0, 1, 2].map(|i| goal[i] - a[i]);
+            let dist = norm(&d);
+            // One envelope-sized step along the way (the envelope would clamp a longer one);
+            // once the target is there, zero steps while the arm settles.
             let step = self.max_step_m.min(dist);
-            let delta = d.map(|v| v / dist * step / self.max_step_m);
+            let delta = if dist > 0.0 {
+                d.map(|v| v / dist * step / self.max_step_m)
+            } else {
+                [0.0; 3]
+            };
             let now = self.arm.now_us();
             let cmd = EeDeltaCommand::from_action(delta, self.max_step_m, now);
             self.arm.command_ee_delta(&cmd).map_err(arm_error)?;

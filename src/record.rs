@@ -169,10 +169,10 @@ where
         Ok(())
     };
     let n = waypoints.len();
+    rig.gripper
+        .open()
+        .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
     rig.session(|rig| {
-        rig.gripper
-            .open()
-            .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
         for (i, w) in waypoints.iter().enumerate() {
             let mut since = 0usize;
             rig.move_to(*w, 0.005, 400, interrupted, &mut |rig| {

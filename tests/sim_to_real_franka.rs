@@ -26,20 +26,25 @@ use docir::sim::{Env as _, EnvConfig, SimEnv, TargetMode, TaskKind};
 
 const POLICY: &str = "checkpoints/docir-pick-varying-3c2p";
 
-fn binary() -> PathBuf {
+fn example(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let bin = exe
         .parent()
         .and_then(Path::parent)
         .unwrap()
-        .join("examples/sim_to_real");
+        .join("examples")
+        .join(name);
     assert!(
         bin.exists(),
-        "{} is missing: build it with `cargo build --features ci-features --example sim_to_real` \
-         (the README's test command does)",
+        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
+         README's test command does)",
         bin.display()
     );
     bin
+}
+
+fn binary() -> PathBuf {
+    example("sim_to_real")
 }
 
 /// The training scene as the example builds it (3 cubes, 2 plates).
@@ -226,8 +231,8 @@ fn assert_inside_envelope(lines: &[serde_json::Value]) {
         let Some(p) = l["tcp_m"].as_array() else {
             continue;
         };
-        for i in 0..3 {
-            let v = p[i].as_f64().unwrap() as f32;
+        for (i, v) in p.iter().enumerate().take(3) {
+            let v = v.as_f64().unwrap() as f32;
             assert!(
                 v >= b.min[i] - tol && v <= b.max[i] + tol,
                 "axis {i}: {v} outside [{}, {}]: {l}",
@@ -376,4 +381,61 @@ fn a_signal_at_a_prompt_ends_the_process_at_once_with_nothing_moving() {
     assert!(err.contains("nothing was moving"), "{err}");
     assert_eq!(clean_finishes(&sim), 1);
     assert_no_violation(&sim);
+}
+
+#[test]
+fn record_sweeps_the_real_arm_inside_the_envelope_and_saves_both_views() {
+    let _one = exclusive();
+    let sim = Sim::start(None);
+    let gripper = RobotiqPeer::spawn(RegisterModel::new(None)).unwrap();
+    let dir = std::env::temp_dir().join(format!("docir-record-franka-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (base, wrist) = cameras(&dir.join("cams"));
+    let out = dir.join("frames");
+    let result = Command::new(example("record"))
+        .current_dir(repo())
+        .args(["--robot", "franka", "--arm-ip", &sim.host])
+        .args(["--gripper", &format!("tcp:{}", gripper.addr())])
+        .arg("--camera-base")
+        .arg(&base)
+        .arg("--camera-wrist")
+        .arg(&wrist)
+        .args([
+            "--ignore-realtime",
+            "--yes",
+            "--heights",
+            "0.25",
+            "--spacing",
+            "0.2",
+        ])
+        .args(["--every", "4"])
+        .arg("--out")
+        .arg(&out)
+        .arg("--log")
+        .arg(dir.join("run.jsonl"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&result.stdout);
+    assert!(
+        result.status.success(),
+        "{text}\n{}\nrun log:\n{}",
+        String::from_utf8_lossy(&result.stderr),
+        std::fs::read_to_string(dir.join("run.jsonl")).unwrap_or_default()
+    );
+    let summary: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    let frames = summary["frames"].as_u64().unwrap() as usize;
+    assert!(summary["waypoints"].as_u64().unwrap() >= 4, "{summary}");
+    let index = std::fs::read_to_string(out.join("frames.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = index
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), frames);
+    for view in ["base", "wrist"] {
+        assert_eq!(std::fs::read_dir(out.join(view)).unwrap().count(), frames);
+    }
+    assert_inside_envelope(&lines);
+    assert!(sim.wait_for_log("Sent Move success response", Duration::from_secs(5)));
+    assert_no_violation(&sim);
+    std::fs::remove_dir_all(dir).unwrap();
 }

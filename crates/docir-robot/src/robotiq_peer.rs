@@ -6,9 +6,9 @@
 //! counts each time the status is read while a motion runs), so tests are deterministic
 //! whatever the machine's speed.
 
+use core::sync::atomic::{AtomicBool, Ordering};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::vec::Vec;
