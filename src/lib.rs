@@ -10,6 +10,7 @@ pub use docir_segment as segment;
 pub use docir_sim as sim;
 
 pub mod deploy;
+pub mod grid;
 pub mod record;
 
 #[cfg(all(feature = "franka", feature = "robotiq"))]

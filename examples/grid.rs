@@ -1,0 +1,253 @@
+//! The paper's experiment grid: `grid run` (a local pool), `grid slurm` (sbatch arrays), and
+//! `grid status` / `grid collect` on the run directories either leaves.
+//!
+//! ```text
+//! cargo run --release --example grid -- run --spec grids/smoke.toml --workers 2
+//! cargo run --release --example grid -- slurm --spec grids/table1.toml [--submit]
+//! cargo run --release --example grid -- status --spec grids/table1.toml
+//! cargo run --release --example grid -- collect --spec grids/table1.toml
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use docir::grid::exec::{run_job, JobOutcome};
+use docir::grid::pool::{run_pool, BUSY_EXIT};
+use docir::grid::{
+    results_csv, results_markdown, run_state, slurm_scripts, GridSpec, RunState, Stage,
+};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Parser, Debug)]
+#[command(about = "Run the paper's experiment grid on this machine or on Slurm")]
+struct Args {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Run every job with a local pool of workers (resumable: run it again after a stop).
+    Run {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+        /// Jobs at a time (each uses the spec's `threads`).
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+    },
+    /// Run one job (what a pool worker or a Slurm array task does).
+    Job {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+        /// pick | bank | place
+        #[arg(long)]
+        stage: String,
+        /// Index of the job in its stage (`$SLURM_ARRAY_TASK_ID`).
+        #[arg(long)]
+        index: usize,
+        /// cpu | cuda | cuda:N
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// Write one sbatch script per stage (arrays, dependencies), and submit them.
+    Slurm {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+        /// Where the scripts go (default: OUT/slurm).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// Submit with sbatch, each stage `--dependency=afterok` on the one before.
+        #[arg(long)]
+        submit: bool,
+    },
+    /// Show where every run stands.
+    Status {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+    },
+    /// Write the results table (CSV and markdown) of the finished runs.
+    Collect {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+        /// Output folder.
+        #[arg(long, default_value = "docs/results")]
+        out: PathBuf,
+    },
+}
+
+fn main() -> Result<()> {
+    match Args::parse().cmd {
+        Cmd::Run { spec, workers } => run(&spec, workers),
+        Cmd::Job {
+            spec,
+            stage,
+            index,
+            device,
+        } => job(&spec, &stage, index, &device),
+        Cmd::Slurm { spec, dir, submit } => slurm(&spec, dir, submit),
+        Cmd::Status { spec } => status(&spec),
+        Cmd::Collect { spec, out } => collect(&spec, &out),
+    }
+}
+
+fn run(spec_path: &Path, workers: usize) -> Result<()> {
+    let spec = GridSpec::load(spec_path)?;
+    let exe = std::env::current_exe().context("finding this program")?;
+    let bar = ProgressBar::new(spec.jobs().len() as u64);
+    bar.set_style(ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} jobs  {msg}",
+    )?);
+    let report = run_pool(&spec, spec_path, &exe, workers, &mut |p| {
+        bar.set_position(p.done as u64);
+        let eta = p
+            .eta_s
+            .map(|s| format!(", ETA {:.1} h", s / 3600.0))
+            .unwrap_or_default();
+        bar.set_message(format!(
+            "{} running, {:.0} env steps/s{eta}",
+            p.running, p.env_steps_per_s
+        ));
+    })?;
+    bar.finish();
+    println!(
+        "{} jobs done, {} failed, {} blocked by a failed dependency",
+        report.done,
+        report.failed.len(),
+        report.blocked
+    );
+    for (job, log) in &report.failed {
+        println!("  failed: {job} (log {})", log.display());
+    }
+    println!(
+        "{{\"done\": {}, \"failed\": {}, \"blocked\": {}}}",
+        report.done,
+        report.failed.len(),
+        report.blocked
+    );
+    if !report.failed.is_empty() {
+        bail!("{} jobs failed", report.failed.len());
+    }
+    Ok(())
+}
+
+fn job(spec_path: &Path, stage: &str, index: usize, device: &str) -> Result<()> {
+    let spec = GridSpec::load(spec_path)?;
+    let job = spec.job(Stage::parse(stage)?, index)?;
+    let device = docir::policy::device(device)?;
+    let outcome = run_job(&spec, &job, &device, &mut |line| println!("{line}"))?;
+    match outcome {
+        JobOutcome::AlreadyDone => println!("{job}: already done"),
+        JobOutcome::Finished => {}
+        JobOutcome::Busy => {
+            println!("{job}: another process works in this run; leaving it");
+            std::process::exit(BUSY_EXIT);
+        }
+    }
+    Ok(())
+}
+
+fn slurm(spec_path: &Path, dir: Option<PathBuf>, submit: bool) -> Result<()> {
+    let spec = GridSpec::load(spec_path)?;
+    let exe = std::env::current_exe()?;
+    let spec_abs = std::fs::canonicalize(spec_path)?;
+    let dir = dir.unwrap_or_else(|| spec.out.join("slurm"));
+    std::fs::create_dir_all(&dir)?;
+    std::fs::create_dir_all(spec.out.join("slurm"))?;
+    let mut previous: Option<String> = None;
+    for (stage, script) in slurm_scripts(&spec, &exe, &spec_abs) {
+        let path = dir.join(format!("{}-{}.sbatch", spec.name, stage.name()));
+        std::fs::write(&path, &script)?;
+        println!(
+            "wrote {} ({} array tasks)",
+            path.display(),
+            spec.stage_jobs(stage).len()
+        );
+        if submit {
+            let mut cmd = std::process::Command::new("sbatch");
+            cmd.arg("--parsable");
+            if let Some(id) = &previous {
+                cmd.arg(format!("--dependency=afterok:{id}"));
+            }
+            let out = cmd.arg(&path).output().context("running sbatch")?;
+            if !out.status.success() {
+                bail!(
+                    "sbatch {}: {}",
+                    path.display(),
+                    String::from_utf8_lossy(&out.stderr).trim()
+                );
+            }
+            let id = String::from_utf8_lossy(&out.stdout)
+                .trim()
+                .split(';')
+                .next()
+                .unwrap_or_default()
+                .to_string();
+            println!("submitted {} as job {id}", stage.name());
+            previous = Some(id);
+        }
+    }
+    Ok(())
+}
+
+fn status(spec_path: &Path) -> Result<()> {
+    let spec = GridSpec::load(spec_path)?;
+    let (mut done, mut partial, mut pending) = (0, 0, 0);
+    for k in spec.runs() {
+        let s = run_state(&spec, &k);
+        let text = match &s {
+            RunState::Done(r) => {
+                done += 1;
+                format!(
+                    "done     success {:.2} (best at {})",
+                    r.success, r.best_step
+                )
+            }
+            RunState::Partial(step) => {
+                partial += 1;
+                format!("partial  {step} / {} env steps", spec.budget_of(&k))
+            }
+            RunState::Pending => {
+                pending += 1;
+                "pending".to_string()
+            }
+        };
+        println!("{:<40} {text}", k.to_string());
+    }
+    for j in spec.stage_jobs(Stage::Bank) {
+        println!(
+            "{:<40} {}",
+            j.to_string(),
+            if spec.is_done(&j) { "done" } else { "pending" }
+        );
+    }
+    println!("{{\"done\": {done}, \"partial\": {partial}, \"pending\": {pending}}}");
+    Ok(())
+}
+
+fn collect(spec_path: &Path, out: &Path) -> Result<()> {
+    let spec = GridSpec::load(spec_path)?;
+    std::fs::create_dir_all(out)?;
+    let (csv, rows) = results_csv(&spec);
+    let csv_path = out.join(format!("{}.csv", spec.name));
+    std::fs::write(&csv_path, csv)?;
+    let md_path = out.join(format!("{}.md", spec.name));
+    std::fs::write(&md_path, results_markdown(&spec))?;
+    println!(
+        "{rows} finished runs of {} → {}, {}",
+        spec.runs().len(),
+        csv_path.display(),
+        md_path.display()
+    );
+    println!(
+        "{{\"rows\": {rows}, \"runs\": {}, \"csv\": {:?}}}",
+        spec.runs().len(),
+        csv_path.display().to_string()
+    );
+    Ok(())
+}

@@ -1,0 +1,1201 @@
+//! The paper's experiment grid as one resumable job: a TOML spec, the runs it names, their
+//! order (Pick DOCIR → a Place start-state bank per cell → every Place run of that cell),
+//! one directory per run, and result files that say whether a run is finished.
+//!
+//! The same [`GridSpec::jobs`] list serves the local pool (`grid run`) and the Slurm arrays
+//! (`grid slurm`): a job is named by its stage and its index in that stage, so an array task
+//! `SLURM_ARRAY_TASK_ID` and a local worker run the same thing. Every job is resumable by
+//! construction: a finished run (its `result.json` is complete and valid) is skipped, an
+//! interrupted one resumes from its latest checkpoint, and a run directory is locked while a
+//! process works in it, so a requeued or restarted job never races an orphaned one.
+
+pub mod exec;
+pub mod pool;
+
+use core::fmt;
+use std::fs;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use docir_policy::obs::Method;
+use docir_sim::config::{TargetMode, TaskKind};
+use serde::{Deserialize, Serialize};
+
+/// What can be wrong with a grid spec, a run directory or a result.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GridError {
+    /// The spec file cannot be read or parsed (unknown keys included).
+    #[error("grid spec {path}: {message}")]
+    Spec {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A value in the spec is invalid.
+    #[error("grid spec: {0}")]
+    Invalid(String),
+    /// A job name that is not in the spec.
+    #[error("no job {stage} #{index} in this grid (it has {count})")]
+    NoSuchJob {
+        /// The stage.
+        stage: String,
+        /// The index.
+        index: usize,
+        /// Jobs in that stage.
+        count: usize,
+    },
+    /// A file of a run could not be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: String,
+        /// What failed.
+        message: String,
+    },
+    /// A job's work failed (training, evaluation, the bank).
+    #[error("{job}: {message}")]
+    Job {
+        /// The job.
+        job: String,
+        /// What failed.
+        message: String,
+    },
+}
+
+fn io_err(path: &Path, e: impl fmt::Display) -> GridError {
+    GridError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Env-step budget per task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// Env steps of a Pick run.
+    pub pick: u64,
+    /// Env steps of a Place run.
+    pub place: u64,
+}
+
+/// Evaluation cadence and episode counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Evaluate (on selection episodes) every this many env steps; the best is kept.
+    pub every: u64,
+    /// Selection episodes per evaluation (they choose the best checkpoint).
+    pub selection_episodes: usize,
+    /// Test episodes the best checkpoint is reported on (disjoint from the selection ones).
+    pub test_episodes: usize,
+}
+
+/// Who makes the Place start states.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BankSource {
+    /// The best Pick DOCIR policy of the cell (the paper).
+    #[default]
+    Policy,
+    /// The simulator's scripted expert (smoke tests: an untrained policy succeeds too
+    /// rarely to make a bank in seconds).
+    Expert,
+}
+
+/// The Place start-state banks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BankSpec {
+    /// Successful Pick terminal states per bank.
+    pub states: usize,
+    /// Pick episodes tried at most to collect them.
+    pub max_episodes: usize,
+    /// Who runs those Pick episodes.
+    #[serde(default)]
+    pub source: BankSource,
+}
+
+/// PPO settings that differ from the defaults (`docir_policy::ppo::PpoConfig`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoOverrides {
+    /// Parallel environments.
+    pub num_envs: Option<usize>,
+    /// Steps per env per rollout.
+    pub num_steps: Option<usize>,
+    /// Minibatches per epoch.
+    pub num_minibatches: Option<usize>,
+    /// Epochs per rollout.
+    pub update_epochs: Option<usize>,
+}
+
+/// Slurm settings of the array jobs.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmSpec {
+    /// `--time` of a Pick or Place run (`HH:MM:SS` or `D-HH:MM:SS`).
+    pub time: String,
+    /// `--time` of a bank job.
+    #[serde(default)]
+    pub bank_time: Option<String>,
+    /// `--partition`, if any.
+    #[serde(default)]
+    pub partition: Option<String>,
+    /// More `#SBATCH` lines, verbatim (e.g. `--account=…`).
+    #[serde(default)]
+    pub extra: Vec<String>,
+}
+
+/// A grid: every combination of tasks, target variants, scene sizes, methods and seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridSpec {
+    /// A name for logs and job names.
+    pub name: String,
+    /// Root of the run directories (relative to the working directory).
+    pub out: PathBuf,
+    /// `pick`, `place`.
+    pub tasks: Vec<String>,
+    /// `fixed`, `varying`.
+    pub targets: Vec<String>,
+    /// `[cubes, plates]` per scene size.
+    pub scenes: Vec<[usize; 2]>,
+    /// Methods (`docir`, `ocr`, `flat`, `ablation-a|b|c`, `state`).
+    pub methods: Vec<String>,
+    /// Run seeds.
+    pub seeds: Vec<u64>,
+    /// Env steps per task.
+    pub budget: Budget,
+    /// Evaluation.
+    pub eval: EvalSpec,
+    /// Place start states.
+    pub bank: BankSpec,
+    /// Threads (cores) per run.
+    pub threads: usize,
+    /// Image side, pixels.
+    #[serde(default = "default_size")]
+    pub size: usize,
+    /// PPO settings other than the defaults.
+    #[serde(default)]
+    pub ppo: PpoOverrides,
+    /// Slurm settings.
+    #[serde(default)]
+    pub slurm: SlurmSpec,
+}
+
+fn default_size() -> usize {
+    64
+}
+
+/// One training run of the grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RunKey {
+    /// Pick or Place.
+    pub task: TaskKind,
+    /// Fixed or varying target.
+    pub target: TargetMode,
+    /// Cubes in the scene.
+    pub cubes: usize,
+    /// Plates in the scene.
+    pub plates: usize,
+    /// The method.
+    pub method: Method,
+    /// The seed.
+    pub seed: u64,
+}
+
+/// A cell of the table: task, target variant and scene size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Cell {
+    /// Pick or Place.
+    pub task: TaskKind,
+    /// Fixed or varying target.
+    pub target: TargetMode,
+    /// Cubes in the scene.
+    pub cubes: usize,
+    /// Plates in the scene.
+    pub plates: usize,
+}
+
+/// The name of a task.
+pub fn task_name(t: TaskKind) -> &'static str {
+    match t {
+        TaskKind::Pick => "pick",
+        TaskKind::Place => "place",
+    }
+}
+
+/// The name of a target variant.
+pub fn target_name(t: TargetMode) -> &'static str {
+    match t {
+        TargetMode::Fixed => "fixed",
+        TargetMode::Varying => "varying",
+    }
+}
+
+impl Cell {
+    /// `pick-varying-2c1p`.
+    pub fn dir_name(&self) -> String {
+        format!(
+            "{}-{}-{}c{}p",
+            task_name(self.task),
+            target_name(self.target),
+            self.cubes,
+            self.plates
+        )
+    }
+}
+
+impl RunKey {
+    /// The run's table cell.
+    pub fn cell(&self) -> Cell {
+        Cell {
+            task: self.task,
+            target: self.target,
+            cubes: self.cubes,
+            plates: self.plates,
+        }
+    }
+
+    /// `pick-varying-2c1p/docir-s1`, relative to the grid's `out`.
+    pub fn rel_dir(&self) -> PathBuf {
+        PathBuf::from(self.cell().dir_name()).join(format!("{}-s{}", self.method.name(), self.seed))
+    }
+}
+
+impl fmt::Display for RunKey {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.rel_dir().display())
+    }
+}
+
+/// The stages, in dependency order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Stage {
+    /// Every Pick run.
+    Pick,
+    /// One Place start-state bank per (target, scene) with Place runs.
+    Bank,
+    /// Every Place run.
+    Place,
+}
+
+impl Stage {
+    /// All stages in order.
+    pub const ALL: [Stage; 3] = [Stage::Pick, Stage::Bank, Stage::Place];
+
+    /// `pick`, `bank`, `place`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Stage::Pick => "pick",
+            Stage::Bank => "bank",
+            Stage::Place => "place",
+        }
+    }
+
+    /// Parses a stage name.
+    ///
+    /// # Errors
+    /// [`GridError::Invalid`] for anything else.
+    pub fn parse(s: &str) -> Result<Self, GridError> {
+        match s {
+            "pick" => Ok(Stage::Pick),
+            "bank" => Ok(Stage::Bank),
+            "place" => Ok(Stage::Place),
+            _ => Err(GridError::Invalid(format!(
+                "unknown stage `{s}` (pick | bank | place)"
+            ))),
+        }
+    }
+}
+
+/// One unit of work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Job {
+    /// Train a run, then evaluate its best checkpoint on the test episodes.
+    Train(RunKey),
+    /// Build the Place start-state bank of a (target, scene) from its best Pick DOCIR run.
+    Bank(Cell),
+}
+
+impl Job {
+    /// The job's stage.
+    pub fn stage(&self) -> Stage {
+        match self {
+            Job::Train(k) if k.task == TaskKind::Pick => Stage::Pick,
+            Job::Train(_) => Stage::Place,
+            Job::Bank(_) => Stage::Bank,
+        }
+    }
+}
+
+impl fmt::Display for Job {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Job::Train(k) => write!(f, "{k}"),
+            Job::Bank(c) => write!(f, "bank {}", bank_cell(c).dir_name()),
+        }
+    }
+}
+
+/// A bank is named by the Place cell it serves.
+fn bank_cell(c: &Cell) -> Cell {
+    Cell {
+        task: TaskKind::Place,
+        ..*c
+    }
+}
+
+fn parse_task(s: &str) -> Result<TaskKind, GridError> {
+    match s {
+        "pick" => Ok(TaskKind::Pick),
+        "place" => Ok(TaskKind::Place),
+        _ => Err(GridError::Invalid(format!(
+            "unknown task `{s}` (pick | place)"
+        ))),
+    }
+}
+
+fn parse_target(s: &str) -> Result<TargetMode, GridError> {
+    match s {
+        "fixed" => Ok(TargetMode::Fixed),
+        "varying" => Ok(TargetMode::Varying),
+        _ => Err(GridError::Invalid(format!(
+            "unknown target `{s}` (fixed | varying)"
+        ))),
+    }
+}
+
+fn parse_method(s: &str) -> Result<Method, GridError> {
+    s.parse::<Method>()
+        .map_err(|e| GridError::Invalid(format!("unknown method `{s}`: {e}")))
+}
+
+impl GridSpec {
+    /// Reads and checks a spec file.
+    ///
+    /// # Errors
+    /// [`GridError::Spec`] for unreadable or unparsable files (unknown keys included),
+    /// [`GridError::Invalid`] for bad values (see [`GridSpec::validate`]).
+    pub fn load(path: &Path) -> Result<Self, GridError> {
+        let text = fs::read_to_string(path).map_err(|e| GridError::Spec {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let spec: GridSpec = toml::from_str(&text).map_err(|e| GridError::Spec {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// Checks every value, so that a grid never fails halfway on a typo.
+    ///
+    /// # Errors
+    /// [`GridError::Invalid`] naming the first problem: unknown task, target or method, no
+    /// seeds, a zero budget, duplicate entries, a Place cell without its Pick DOCIR cell,
+    /// zero threads or episodes, a scene the simulator cannot lay out.
+    pub fn validate(&self) -> Result<(), GridError> {
+        let bad = |m: String| Err(GridError::Invalid(m));
+        if self.name.trim().is_empty()
+            || !self
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return bad(format!(
+                "name `{}`: use letters, digits, - and _",
+                self.name
+            ));
+        }
+        for (what, n) in [
+            ("tasks", self.tasks.len()),
+            ("targets", self.targets.len()),
+            ("scenes", self.scenes.len()),
+            ("methods", self.methods.len()),
+            ("seeds", self.seeds.len()),
+        ] {
+            if n == 0 {
+                return bad(format!("`{what}` is empty"));
+            }
+        }
+        let tasks = self
+            .tasks
+            .iter()
+            .map(|t| parse_task(t))
+            .collect::<Result<Vec<_>, _>>()?;
+        self.targets
+            .iter()
+            .try_for_each(|t| parse_target(t).map(|_| ()))?;
+        let methods = self
+            .methods
+            .iter()
+            .map(|m| parse_method(m))
+            .collect::<Result<Vec<_>, _>>()?;
+        fn dupes<T: PartialEq + fmt::Debug>(what: &str, v: &[T]) -> Result<(), GridError> {
+            for (i, x) in v.iter().enumerate() {
+                if v[..i].contains(x) {
+                    return Err(GridError::Invalid(format!("`{what}` lists {x:?} twice")));
+                }
+            }
+            Ok(())
+        }
+        dupes("tasks", &self.tasks)?;
+        dupes("targets", &self.targets)?;
+        dupes("scenes", &self.scenes)?;
+        dupes("methods", &self.methods)?;
+        dupes("seeds", &self.seeds)?;
+        if tasks.contains(&TaskKind::Pick) && self.budget.pick == 0 {
+            return bad("budget.pick is 0".into());
+        }
+        if tasks.contains(&TaskKind::Place) {
+            if self.budget.place == 0 {
+                return bad("budget.place is 0".into());
+            }
+            // Place start states come from the best Pick DOCIR policy of the same cell.
+            if !tasks.contains(&TaskKind::Pick) || !methods.contains(&Method::Docir) {
+                return bad(
+                    "Place runs need the Pick DOCIR runs of the same cells (their best policy \
+                     makes the Place start states): add `pick` to tasks and `docir` to methods"
+                        .into(),
+                );
+            }
+            if self.bank.states == 0 || self.bank.max_episodes < self.bank.states {
+                return bad("bank.states must be > 0 and bank.max_episodes >= bank.states".into());
+            }
+        }
+        for (what, v) in [
+            ("ppo.num_envs", self.ppo.num_envs),
+            ("ppo.num_steps", self.ppo.num_steps),
+            ("ppo.num_minibatches", self.ppo.num_minibatches),
+            ("ppo.update_epochs", self.ppo.update_epochs),
+        ] {
+            if v == Some(0) {
+                return bad(format!("{what} is 0"));
+            }
+        }
+        if self.threads == 0 {
+            return bad("threads is 0".into());
+        }
+        if self.eval.selection_episodes == 0 || self.eval.test_episodes == 0 {
+            return bad("eval.selection_episodes and eval.test_episodes must be > 0".into());
+        }
+        if self.size == 0 || self.size > 1024 {
+            return bad(format!("size {} (1..=1024 pixels)", self.size));
+        }
+        for s in &self.scenes {
+            let cfg = docir_sim::EnvConfig {
+                cubes: s[0],
+                plates: s[1],
+                ..docir_sim::EnvConfig::default()
+            };
+            cfg.validate()
+                .map_err(|e| GridError::Invalid(format!("scene {s:?}: {e}")))?;
+        }
+        if !self.slurm.time.is_empty() && !valid_slurm_time(&self.slurm.time) {
+            return bad(format!(
+                "slurm.time `{}`: expected HH:MM:SS or D-HH:MM:SS",
+                self.slurm.time
+            ));
+        }
+        Ok(())
+    }
+
+    /// Every run, Pick runs first, in a stable order.
+    pub fn runs(&self) -> Vec<RunKey> {
+        let mut out = Vec::new();
+        for task in ["pick", "place"] {
+            if !self.tasks.iter().any(|t| t == task) {
+                continue;
+            }
+            let task = parse_task(task).unwrap_or(TaskKind::Pick);
+            for target in &self.targets {
+                let target = parse_target(target).unwrap_or(TargetMode::Varying);
+                for s in &self.scenes {
+                    for m in &self.methods {
+                        let method = parse_method(m).unwrap_or(Method::Docir);
+                        for &seed in &self.seeds {
+                            out.push(RunKey {
+                                task,
+                                target,
+                                cubes: s[0],
+                                plates: s[1],
+                                method,
+                                seed,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The jobs of `stage`, in array-index order.
+    pub fn stage_jobs(&self, stage: Stage) -> Vec<Job> {
+        match stage {
+            Stage::Pick | Stage::Place => self
+                .runs()
+                .into_iter()
+                .map(Job::Train)
+                .filter(|j| j.stage() == stage)
+                .collect(),
+            Stage::Bank => {
+                let mut cells: Vec<Cell> = Vec::new();
+                for k in self.runs() {
+                    if k.task == TaskKind::Place {
+                        let c = Cell {
+                            task: TaskKind::Pick,
+                            ..k.cell()
+                        };
+                        if !cells.contains(&c) {
+                            cells.push(c);
+                        }
+                    }
+                }
+                cells.into_iter().map(Job::Bank).collect()
+            }
+        }
+    }
+
+    /// Every job, stage by stage.
+    pub fn jobs(&self) -> Vec<Job> {
+        Stage::ALL
+            .iter()
+            .flat_map(|s| self.stage_jobs(*s))
+            .collect()
+    }
+
+    /// The job `index` of `stage`.
+    ///
+    /// # Errors
+    /// [`GridError::NoSuchJob`].
+    pub fn job(&self, stage: Stage, index: usize) -> Result<Job, GridError> {
+        let jobs = self.stage_jobs(stage);
+        jobs.get(index).copied().ok_or(GridError::NoSuchJob {
+            stage: stage.name().into(),
+            index,
+            count: jobs.len(),
+        })
+    }
+
+    /// The jobs `job` waits for.
+    pub fn deps(&self, job: &Job) -> Vec<Job> {
+        match job {
+            Job::Train(k) if k.task == TaskKind::Place => vec![Job::Bank(Cell {
+                task: TaskKind::Pick,
+                ..k.cell()
+            })],
+            Job::Train(_) => Vec::new(),
+            Job::Bank(c) => self
+                .seeds
+                .iter()
+                .map(|&seed| {
+                    Job::Train(RunKey {
+                        task: TaskKind::Pick,
+                        target: c.target,
+                        cubes: c.cubes,
+                        plates: c.plates,
+                        method: Method::Docir,
+                        seed,
+                    })
+                })
+                .collect(),
+        }
+    }
+
+    /// A run's directory.
+    pub fn run_dir(&self, k: &RunKey) -> PathBuf {
+        self.out.join(k.rel_dir())
+    }
+
+    /// The Place start-state bank of a Pick cell.
+    pub fn bank_path(&self, c: &Cell) -> PathBuf {
+        self.out
+            .join("banks")
+            .join(format!("{}.json", bank_cell(c).dir_name()))
+    }
+
+    /// The env steps of a run.
+    pub fn budget_of(&self, k: &RunKey) -> u64 {
+        match k.task {
+            TaskKind::Pick => self.budget.pick,
+            TaskKind::Place => self.budget.place,
+        }
+    }
+
+    /// Whether `job` has finished (its result is complete and valid).
+    pub fn is_done(&self, job: &Job) -> bool {
+        match job {
+            Job::Train(k) => read_result(&self.run_dir(k)).is_ok_and(|r| r.matches(k)),
+            Job::Bank(c) => docir_sim::StateBank::load(&self.bank_path(c))
+                .is_ok_and(|b| b.states.len() >= self.bank.states.min(1)),
+        }
+    }
+}
+
+fn valid_slurm_time(t: &str) -> bool {
+    let (days, rest) = match t.split_once('-') {
+        Some((d, r)) => (Some(d), r),
+        None => (None, t),
+    };
+    let digits = |s: &str| !s.is_empty() && s.chars().all(|c| c.is_ascii_digit());
+    days.is_none_or(digits) && {
+        let parts: Vec<&str> = rest.split(':').collect();
+        (1..=3).contains(&parts.len()) && parts.iter().all(|p| digits(p))
+    }
+}
+
+/// What a finished run reports: one row of `table1.csv`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunResult {
+    /// `pick` | `place`.
+    pub task: String,
+    /// `fixed` | `varying`.
+    pub target: String,
+    /// Cubes.
+    pub cubes: usize,
+    /// Plates.
+    pub plates: usize,
+    /// Method name.
+    pub method: String,
+    /// Seed.
+    pub seed: u64,
+    /// Env steps trained.
+    pub env_steps: u64,
+    /// Training wall clock over all attempts, s.
+    pub wall_clock_s: f64,
+    /// Env step of the checkpoint kept as best (on the selection episodes).
+    pub best_step: u64,
+    /// Its success on the selection episodes.
+    pub selection_success: f64,
+    /// Test episodes it was reported on.
+    pub test_episodes: usize,
+    /// Successes among them.
+    pub test_successes: usize,
+    /// `test_successes / test_episodes`.
+    pub success: f64,
+    /// Mean test episode length.
+    pub mean_length: f64,
+}
+
+impl RunResult {
+    /// Whether this result belongs to `k` and is internally consistent.
+    pub fn matches(&self, k: &RunKey) -> bool {
+        self.task == task_name(k.task)
+            && self.target == target_name(k.target)
+            && self.cubes == k.cubes
+            && self.plates == k.plates
+            && self.method == k.method.name()
+            && self.seed == k.seed
+            && self.test_episodes > 0
+            && self.test_successes <= self.test_episodes
+            && (self.success - self.test_successes as f64 / self.test_episodes as f64).abs() < 1e-9
+    }
+}
+
+/// The result file of a run directory.
+pub const RESULT_FILE: &str = "result.json";
+
+/// Reads a run's result.
+///
+/// # Errors
+/// [`GridError::Io`] when it is missing, truncated or not a result.
+pub fn read_result(run_dir: &Path) -> Result<RunResult, GridError> {
+    let path = run_dir.join(RESULT_FILE);
+    let text = fs::read_to_string(&path).map_err(|e| io_err(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| io_err(&path, e))
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsynced, then
+/// renamed over `path`, then the directory fsynced.
+///
+/// # Errors
+/// [`GridError::Io`].
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), GridError> {
+    let dir = path.parent().unwrap_or_else(|| Path::new("."));
+    fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
+        std::process::id()
+    ));
+    let mut f = fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
+    f.write_all(bytes).map_err(|e| io_err(&tmp, e))?;
+    f.sync_all().map_err(|e| io_err(&tmp, e))?;
+    drop(f);
+    fs::rename(&tmp, path).map_err(|e| io_err(path, e))?;
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Writes a run's result atomically.
+///
+/// # Errors
+/// [`GridError::Io`].
+pub fn write_result(run_dir: &Path, r: &RunResult) -> Result<(), GridError> {
+    let text = serde_json::to_string_pretty(r).map_err(|e| io_err(run_dir, e))?;
+    write_atomic(&run_dir.join(RESULT_FILE), text.as_bytes())
+}
+
+/// An exclusive lock on a run directory for as long as it lives (the OS releases it when the
+/// process dies, so a killed job never leaves a stale lock).
+#[derive(Debug)]
+pub struct RunLock {
+    _file: fs::File,
+}
+
+impl RunLock {
+    /// Takes the lock of `dir`, or says who has it.
+    ///
+    /// # Errors
+    /// [`GridError::Io`] when the lock file cannot be opened; `Ok(None)` when another process
+    /// holds the lock.
+    pub fn try_take(dir: &Path) -> Result<Option<Self>, GridError> {
+        fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let path = dir.join(".lock");
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(|e| io_err(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(Some(Self { _file: file })),
+            Err(fs::TryLockError::WouldBlock) => Ok(None),
+            Err(fs::TryLockError::Error(e)) => Err(io_err(&path, e)),
+        }
+    }
+}
+
+/// Where a run stands.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunState {
+    /// Finished: its result.
+    Done(Box<RunResult>),
+    /// Started: env steps so far (from its metrics).
+    Partial(u64),
+    /// Not started.
+    Pending,
+}
+
+/// The state of a run from its directory.
+pub fn run_state(spec: &GridSpec, k: &RunKey) -> RunState {
+    let dir = spec.run_dir(k);
+    match read_result(&dir) {
+        Ok(r) if r.matches(k) => RunState::Done(Box::new(r)),
+        _ => match last_metrics_step(&dir) {
+            Some(s) => RunState::Partial(s),
+            None => RunState::Pending,
+        },
+    }
+}
+
+/// The `global_step` of the last complete row of a run's `metrics.csv`.
+pub fn last_metrics_step(run_dir: &Path) -> Option<u64> {
+    let text = fs::read_to_string(run_dir.join("metrics.csv")).ok()?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next()?.split(',').collect();
+    let col = header.iter().position(|h| *h == "global_step")?;
+    text.lines()
+        .skip(1)
+        .filter(|l| l.split(',').count() == header.len())
+        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+        .map(|v| v as u64)
+        .last()
+}
+
+/// The paper's Table 1 (skill learning success rates), for the cells it has.
+pub fn paper_number(c: &Cell, method: Method) -> Option<f64> {
+    let row: [f64; 8] = match (c.target, method) {
+        (TargetMode::Fixed, Method::Docir) => [0.94, 0.96, 0.93, 0.91, 0.82, 0.86, 0.83, 0.52],
+        (TargetMode::Fixed, Method::Ocr) => [0.92, 0.96, 0.91, 0.87, 0.77, 0.67, 0.66, 0.56],
+        (TargetMode::Fixed, Method::Flat) => [0.92, 0.82, 0.79, 0.76, 0.12, 0.12, 0.02, 0.02],
+        (TargetMode::Varying, Method::Docir) => [0.95, 0.95, 0.90, 0.94, 0.81, 0.73, 0.34, 0.32],
+        (TargetMode::Varying, Method::Ocr) => [0.56, 0.49, 0.00, 0.03, 0.25, 0.02, 0.00, 0.00],
+        (TargetMode::Varying, Method::Flat) => [0.15, 0.00, 0.00, 0.00, 0.00, 0.00, 0.00, 0.01],
+        _ => return None,
+    };
+    let scene = [(2, 1), (3, 2), (4, 3), (5, 4)]
+        .iter()
+        .position(|s| *s == (c.cubes, c.plates))?;
+    let off = if c.task == TaskKind::Place { 4 } else { 0 };
+    Some(row[off + scene])
+}
+
+/// `table1.csv`: one row per finished run, in the spec's order.
+pub fn results_csv(spec: &GridSpec) -> (String, usize) {
+    let mut out = String::from(
+        "task,target,cubes,plates,method,seed,env_steps,wall_clock_s,best_step,selection_success,test_episodes,test_successes,success,mean_length\n",
+    );
+    let mut n = 0;
+    for k in spec.runs() {
+        if let RunState::Done(r) = run_state(spec, &k) {
+            out.push_str(&format!(
+                "{},{},{},{},{},{},{},{:.1},{},{:.4},{},{},{:.4},{:.2}\n",
+                r.task,
+                r.target,
+                r.cubes,
+                r.plates,
+                r.method,
+                r.seed,
+                r.env_steps,
+                r.wall_clock_s,
+                r.best_step,
+                r.selection_success,
+                r.test_episodes,
+                r.test_successes,
+                r.success,
+                r.mean_length
+            ));
+            n += 1;
+        }
+    }
+    (out, n)
+}
+
+/// Mean and (sample) standard deviation.
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
+/// The markdown table in the paper's layout: a block per target variant, a row per method, a
+/// column per (task, scene); each cell `mean ± std (n seeds) [paper]`, `–` where no run has
+/// finished.
+pub fn results_markdown(spec: &GridSpec) -> String {
+    let runs = spec.runs();
+    let done: Vec<(RunKey, RunResult)> = runs
+        .iter()
+        .filter_map(|k| match run_state(spec, k) {
+            RunState::Done(r) => Some((*k, *r)),
+            _ => None,
+        })
+        .collect();
+    let mut cols: Vec<(TaskKind, [usize; 2])> = Vec::new();
+    for k in &runs {
+        let c = (k.task, [k.cubes, k.plates]);
+        if !cols.contains(&c) {
+            cols.push(c);
+        }
+    }
+    let mut md = String::new();
+    md.push_str("| | ");
+    md.push_str(
+        &cols
+            .iter()
+            .map(|(t, s)| format!("{} ({}, {})", task_name(*t), s[0], s[1]))
+            .collect::<Vec<_>>()
+            .join(" | "),
+    );
+    md.push_str(" |\n|---|");
+    md.push_str(&"---|".repeat(cols.len()));
+    md.push('\n');
+    for target in &spec.targets {
+        let target = parse_target(target).unwrap_or(TargetMode::Varying);
+        md.push_str(&format!(
+            "| **{} target** |{}\n",
+            target_name(target),
+            " |".repeat(cols.len())
+        ));
+        for m in &spec.methods {
+            let method = parse_method(m).unwrap_or(Method::Docir);
+            md.push_str(&format!("| {} |", method.name()));
+            for (task, s) in &cols {
+                let v: Vec<f64> = done
+                    .iter()
+                    .filter(|(k, _)| {
+                        k.task == *task
+                            && k.target == target
+                            && [k.cubes, k.plates] == *s
+                            && k.method == method
+                    })
+                    .map(|(_, r)| r.success)
+                    .collect();
+                let cell = Cell {
+                    task: *task,
+                    target,
+                    cubes: s[0],
+                    plates: s[1],
+                };
+                let paper = paper_number(&cell, method)
+                    .map(|p| format!(" [{p:.2}]"))
+                    .unwrap_or_default();
+                if v.is_empty() {
+                    md.push_str(&format!(" –{paper} |"));
+                } else {
+                    let (mean, std) = mean_std(&v);
+                    md.push_str(&format!(" {mean:.2} ± {std:.2} ({}){paper} |", v.len()));
+                }
+            }
+            md.push('\n');
+        }
+    }
+    md.push_str(
+        "\nSuccess of each run's best checkpoint (chosen on selection episodes) on its test \
+         episodes, mean ± std over the finished seeds (their number in parentheses); the \
+         paper's number in brackets.\n",
+    );
+    md
+}
+
+/// One `#SBATCH` script per stage that has jobs, with `--array` over the stage's jobs.
+/// `exe` is the `grid` program as the compute nodes see it, `spec_path` the spec.
+pub fn slurm_scripts(spec: &GridSpec, exe: &Path, spec_path: &Path) -> Vec<(Stage, String)> {
+    let mut out = Vec::new();
+    for stage in Stage::ALL {
+        let n = spec.stage_jobs(stage).len();
+        if n == 0 {
+            continue;
+        }
+        let time = match stage {
+            Stage::Bank => spec
+                .slurm
+                .bank_time
+                .clone()
+                .unwrap_or_else(|| spec.slurm.time.clone()),
+            _ => spec.slurm.time.clone(),
+        };
+        let logs = spec.out.join("slurm");
+        let mut s = String::from("#!/bin/bash\n");
+        s.push_str(&format!(
+            "#SBATCH --job-name={}-{}\n",
+            spec.name,
+            stage.name()
+        ));
+        s.push_str(&format!("#SBATCH --array=0-{}\n", n - 1));
+        s.push_str("#SBATCH --ntasks=1\n");
+        s.push_str(&format!("#SBATCH --cpus-per-task={}\n", spec.threads));
+        if !time.is_empty() {
+            s.push_str(&format!("#SBATCH --time={time}\n"));
+        }
+        if let Some(p) = &spec.slurm.partition {
+            s.push_str(&format!("#SBATCH --partition={p}\n"));
+        }
+        // A requeued task (node failure, preemption) starts over in the same run directory
+        // and resumes from its latest checkpoint; the log is appended to, not replaced.
+        s.push_str("#SBATCH --requeue\n#SBATCH --open-mode=append\n");
+        s.push_str(&format!("#SBATCH --output={}/%x-%a.out\n", logs.display()));
+        for e in &spec.slurm.extra {
+            s.push_str(&format!("#SBATCH {e}\n"));
+        }
+        s.push_str("set -euo pipefail\n");
+        s.push_str(&format!(
+            "export RAYON_NUM_THREADS=${{SLURM_CPUS_PER_TASK:-{}}}\n",
+            spec.threads
+        ));
+        s.push_str(&format!(
+            "exec {} job --spec {} --stage {} --index \"$SLURM_ARRAY_TASK_ID\"\n",
+            shell_quote(&exe.display().to_string()),
+            shell_quote(&spec_path.display().to_string()),
+            stage.name()
+        ));
+        out.push((stage, s));
+    }
+    out
+}
+
+fn shell_quote(s: &str) -> String {
+    if s.chars()
+        .all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c))
+    {
+        s.to_string()
+    } else {
+        format!("'{}'", s.replace('\'', "'\\''"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn smoke() -> GridSpec {
+        toml::from_str(
+            r#"
+name = "t"
+out = "runs/t"
+tasks = ["pick", "place"]
+targets = ["varying"]
+scenes = [[2, 1], [3, 2]]
+methods = ["docir", "flat"]
+seeds = [1, 2]
+threads = 1
+[budget]
+pick = 100
+place = 200
+[eval]
+every = 50
+selection_episodes = 5
+test_episodes = 10
+[bank]
+states = 4
+max_episodes = 40
+[slurm]
+time = "01:00:00"
+"#,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn jobs_are_ordered_pick_bank_place_with_their_dependencies() {
+        let s = smoke();
+        s.validate().unwrap();
+        assert_eq!(s.runs().len(), 2 * 2 * 2 * 2);
+        assert_eq!(s.stage_jobs(Stage::Pick).len(), 8);
+        assert_eq!(s.stage_jobs(Stage::Bank).len(), 2);
+        assert_eq!(s.stage_jobs(Stage::Place).len(), 8);
+        let place = s.job(Stage::Place, 0).unwrap();
+        let bank = s.deps(&place);
+        assert_eq!(bank, vec![s.job(Stage::Bank, 0).unwrap()]);
+        let picks = s.deps(&bank[0]);
+        assert_eq!(picks.len(), 2);
+        for p in &picks {
+            let Job::Train(k) = p else { panic!() };
+            assert_eq!(
+                (k.task, k.method, k.cubes),
+                (TaskKind::Pick, Method::Docir, 2)
+            );
+        }
+        assert!(s.job(Stage::Bank, 2).is_err());
+        assert_eq!(
+            s.run_dir(&match place {
+                Job::Train(k) => k,
+                _ => panic!(),
+            }),
+            PathBuf::from("runs/t/place-varying-2c1p/docir-s1")
+        );
+    }
+
+    #[test]
+    fn bad_specs_fail_before_anything_starts() {
+        let cases: [(&str, fn(&mut GridSpec)); 8] = [
+            ("unknown method", |s| s.methods.push("docirr".into())),
+            ("unknown task", |s| s.tasks.push("push".into())),
+            ("`seeds` is empty", |s| s.seeds.clear()),
+            ("budget.place is 0", |s| s.budget.place = 0),
+            ("need the Pick DOCIR", |s| {
+                s.methods.retain(|m| m != "docir")
+            }),
+            ("need the Pick DOCIR", |s| s.tasks.retain(|t| t != "pick")),
+            ("twice", |s| s.seeds.push(1)),
+            ("slurm.time", |s| s.slurm.time = "ten hours".into()),
+        ];
+        for (want, f) in cases {
+            let mut s = smoke();
+            f(&mut s);
+            let e = s.validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        }
+        let e = toml::from_str::<GridSpec>("name = \"x\"\nbogus = 1\n").unwrap_err();
+        assert!(
+            e.to_string().contains("bogus") || e.to_string().contains("unknown"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn results_are_valid_only_when_complete_and_their_own() {
+        let dir = std::env::temp_dir().join(format!("docir-grid-res-{}", std::process::id()));
+        let k = smoke().runs()[0];
+        let r = RunResult {
+            task: "pick".into(),
+            target: "varying".into(),
+            cubes: 2,
+            plates: 1,
+            method: "docir".into(),
+            seed: 1,
+            env_steps: 100,
+            wall_clock_s: 1.0,
+            best_step: 50,
+            selection_success: 0.4,
+            test_episodes: 10,
+            test_successes: 3,
+            success: 0.3,
+            mean_length: 20.0,
+        };
+        write_result(&dir, &r).unwrap();
+        assert!(read_result(&dir).unwrap().matches(&k));
+        // Truncated: not a result.
+        let text = fs::read_to_string(dir.join(RESULT_FILE)).unwrap();
+        fs::write(dir.join(RESULT_FILE), &text[..text.len() / 2]).unwrap();
+        assert!(read_result(&dir).is_err());
+        // Another run's result.
+        write_result(
+            &dir,
+            &RunResult {
+                seed: 2,
+                ..r.clone()
+            },
+        )
+        .unwrap();
+        assert!(!read_result(&dir).unwrap().matches(&k));
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_run_directory_is_locked_while_a_process_holds_it() {
+        let dir = std::env::temp_dir().join(format!("docir-grid-lock-{}", std::process::id()));
+        let a = RunLock::try_take(&dir).unwrap();
+        assert!(a.is_some());
+        assert!(RunLock::try_take(&dir).unwrap().is_none());
+        drop(a);
+        assert!(RunLock::try_take(&dir).unwrap().is_some());
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn slurm_scripts_have_arrays_cpus_time_and_requeue() {
+        let s = smoke();
+        let scripts = slurm_scripts(
+            &s,
+            Path::new("/opt/docir/grid"),
+            Path::new("grids/smoke.toml"),
+        );
+        assert_eq!(scripts.len(), 3);
+        let (stage, pick) = &scripts[0];
+        assert_eq!(*stage, Stage::Pick);
+        for line in [
+            "#SBATCH --array=0-7",
+            "#SBATCH --cpus-per-task=1",
+            "#SBATCH --time=01:00:00",
+            "#SBATCH --requeue",
+            "job --spec grids/smoke.toml --stage pick --index \"$SLURM_ARRAY_TASK_ID\"",
+        ] {
+            assert!(pick.contains(line), "{line}:\n{pick}");
+        }
+        assert!(scripts[1].1.contains("#SBATCH --array=0-1"));
+    }
+
+    #[test]
+    fn the_paper_table_is_indexed_by_cell() {
+        let c = Cell {
+            task: TaskKind::Place,
+            target: TargetMode::Varying,
+            cubes: 3,
+            plates: 2,
+        };
+        assert_eq!(paper_number(&c, Method::Docir), Some(0.73));
+        let c = Cell {
+            task: TaskKind::Pick,
+            target: TargetMode::Fixed,
+            cubes: 5,
+            plates: 4,
+        };
+        assert_eq!(paper_number(&c, Method::Flat), Some(0.76));
+        assert_eq!(paper_number(&c, Method::State), None);
+    }
+}

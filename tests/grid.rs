@@ -1,0 +1,231 @@
+//! The grid end to end through the local pool: the committed specs parse into the paper's
+//! 144 runs and 8 banks; the smoke grid runs Pick → bank → Place to valid results and a
+//! collected table; a pool killed with SIGKILL mid-run and started again finishes, leaving
+//! the results of the runs that had finished untouched; a corrupt result makes only that run
+//! rerun.
+//!
+//! Uses the `grid` example binary, which the README's test command builds.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use docir::grid::{read_result, GridSpec, Job, Stage};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn grid_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe
+        .parent()
+        .and_then(Path::parent)
+        .unwrap()
+        .join("examples/grid");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
+         README's test command does)",
+        bin.display()
+    );
+    bin
+}
+
+#[test]
+fn the_committed_specs_are_the_papers_grid_and_a_smoke_grid() {
+    let t = GridSpec::load(&repo().join("grids/table1.toml")).unwrap();
+    assert_eq!(t.runs().len(), 144);
+    assert_eq!(t.stage_jobs(Stage::Pick).len(), 72);
+    assert_eq!(t.stage_jobs(Stage::Bank).len(), 8);
+    assert_eq!(t.stage_jobs(Stage::Place).len(), 72);
+    let s = GridSpec::load(&repo().join("grids/smoke.toml")).unwrap();
+    assert_eq!(s.jobs().len(), 3);
+}
+
+/// The smoke spec with its runs under `dir`.
+fn smoke_in(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(repo().join("grids/smoke.toml")).unwrap();
+    let out = dir.join("runs");
+    let text = text.replace(
+        "out = \"runs/grid/smoke\"",
+        &format!("out = {:?}", out.display().to_string()),
+    );
+    let path = dir.join("smoke.toml");
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn run_pool(spec: &Path) -> std::process::Output {
+    Command::new(grid_bin())
+        .args(["run", "--workers", "2", "--spec"])
+        .arg(spec)
+        .current_dir(repo())
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken() {
+    let dir = std::env::temp_dir().join(format!("docir-grid-pool-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let spec_path = smoke_in(&dir);
+    let spec = GridSpec::load(&spec_path).unwrap();
+    let jobs = spec.jobs();
+
+    // Start, and SIGKILL the pool once the Pick run has written progress.
+    let mut pool = Command::new(grid_bin())
+        .args(["run", "--workers", "1", "--spec"])
+        .arg(&spec_path)
+        .current_dir(repo())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let Job::Train(pick) = jobs[0] else { panic!() };
+    let pick_dir = spec.run_dir(&pick);
+    let end = Instant::now() + Duration::from_secs(300);
+    while !pick_dir.join("metrics.csv").exists() {
+        assert!(Instant::now() < end, "the Pick run never started");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    pool.kill().unwrap();
+    pool.wait().unwrap();
+
+    // Started again, it finishes everything (an orphaned child is waited for, not raced).
+    let out = run_pool(&spec_path);
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for j in &jobs {
+        assert!(spec.is_done(j), "{j} not done");
+    }
+    let place_key = match jobs[2] {
+        Job::Train(k) => k,
+        _ => panic!(),
+    };
+    let pick_result = read_result(&pick_dir).unwrap();
+    let place_result = read_result(&spec.run_dir(&place_key)).unwrap();
+    assert_eq!(pick_result.env_steps, 256);
+    assert_eq!(place_result.test_episodes, 6);
+    let log = std::fs::read_to_string(pick_dir.join("log.txt")).unwrap();
+    assert!(
+        log.contains("resuming") || log.contains("training"),
+        "{log}"
+    );
+
+    // Killed again mid-Place (Pick finished): the restart finishes with Pick's row as it was.
+    let place_dir = spec.run_dir(&place_key);
+    let pick_bytes = std::fs::read(pick_dir.join("result.json")).unwrap();
+    std::fs::remove_dir_all(&place_dir).unwrap();
+    let mut pool = Command::new(grid_bin())
+        .args(["run", "--workers", "1", "--spec"])
+        .arg(&spec_path)
+        .current_dir(repo())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    while !place_dir.join("metrics.csv").exists() {
+        assert!(Instant::now() < end, "the Place run never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    pool.kill().unwrap();
+    pool.wait().unwrap();
+    let out = run_pool(&spec_path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        std::fs::read(pick_dir.join("result.json")).unwrap(),
+        pick_bytes
+    );
+    assert!(read_result(&place_dir).unwrap().matches(&place_key));
+
+    // A third start does nothing: every result is valid.
+    let out = run_pool(&spec_path);
+    assert!(out.status.success());
+    assert_eq!(read_result(&pick_dir).unwrap(), pick_result);
+
+    // A corrupt result reruns that run only; the others are not touched.
+    let place_file = spec.run_dir(&place_key).join("result.json");
+    let pick_bytes = std::fs::read(pick_dir.join("result.json")).unwrap();
+    std::fs::write(&place_file, b"{\"task\": \"pla").unwrap();
+    let out = run_pool(&spec_path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(read_result(&spec.run_dir(&place_key))
+        .unwrap()
+        .matches(&place_key));
+    assert_eq!(
+        std::fs::read(pick_dir.join("result.json")).unwrap(),
+        pick_bytes
+    );
+
+    // status and collect see every run.
+    let status = Command::new(grid_bin())
+        .args(["status", "--spec"])
+        .arg(&spec_path)
+        .output()
+        .unwrap();
+    let last = String::from_utf8_lossy(&status.stdout);
+    let summary: serde_json::Value = serde_json::from_str(last.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["done"], 2);
+    let table = dir.join("results");
+    let collect = Command::new(grid_bin())
+        .args(["collect", "--spec"])
+        .arg(&spec_path)
+        .arg("--out")
+        .arg(&table)
+        .output()
+        .unwrap();
+    assert!(collect.status.success());
+    let csv = std::fs::read_to_string(table.join("smoke.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert!(
+        rows[1].starts_with("pick,varying,2,1,docir,1,256,"),
+        "{csv}"
+    );
+    assert!(
+        rows[2].starts_with("place,varying,2,1,docir,1,256,"),
+        "{csv}"
+    );
+    let md = std::fs::read_to_string(table.join("smoke.md")).unwrap();
+    assert!(md.contains("[0.95]") && md.contains("[0.81]"), "{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_bad_spec_is_one_clear_error_before_anything_starts() {
+    let dir = std::env::temp_dir().join(format!("docir-grid-bad-{}", std::process::id()));
+    let spec = smoke_in(&dir);
+    let text = std::fs::read_to_string(&spec).unwrap();
+    for (from, to, want) in [
+        (
+            "methods = [\"docir\"]",
+            "methods = [\"docir\", \"dokir\"]",
+            "unknown method",
+        ),
+        ("seeds = [1]", "seeds = []", "`seeds` is empty"),
+        ("pick = 256", "pick = 0", "budget.pick is 0"),
+        ("threads = 1", "threads = 1\nworkerz = 2", "workerz"),
+    ] {
+        std::fs::write(&spec, text.replace(from, to)).unwrap();
+        let out = run_pool(&spec);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{want}: {err}");
+        assert!(!dir.join("runs").exists(), "something started");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
