@@ -6,9 +6,10 @@
 //!
 //! Uses the `grid` example binary, which the README's test command builds.
 
+use core::time::Duration;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use docir::grid::{read_result, GridSpec, Job, Stage};
 

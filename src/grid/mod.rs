@@ -1082,7 +1082,8 @@ time = "01:00:00"
 
     #[test]
     fn bad_specs_fail_before_anything_starts() {
-        let cases: [(&str, fn(&mut GridSpec)); 8] = [
+        type Edit = fn(&mut GridSpec);
+        let cases: [(&str, Edit); 8] = [
             ("unknown method", |s| s.methods.push("docirr".into())),
             ("unknown task", |s| s.tasks.push("push".into())),
             ("`seeds` is empty", |s| s.seeds.clear()),

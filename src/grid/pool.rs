@@ -5,10 +5,11 @@
 //! checkpoint: a restarted pool skips finished runs, resumes the others, and waits for runs
 //! an orphaned child still holds.
 
+use core::time::Duration;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use super::{last_metrics_step, GridError, GridSpec, Job, Stage};
 
