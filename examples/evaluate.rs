@@ -2,17 +2,22 @@
 //!
 //! ```text
 //! cargo run --release --example evaluate -- --checkpoint checkpoints/docir-pick-varying-2c1p \
-//!     --episodes 100 [--ood unseen-colours|distractors] [--seed S]
+//!     --episodes 100 [--ood unseen-colours|distractors] [--seed S] [--seeds test|selection]
 //! ```
 //!
-//! The last line printed is a JSON object with the success rate.
+//! `--checkpoint` is a checkpoint directory, or a run's `OUT/best` / `OUT/latest` (the
+//! pointer is followed). Episodes come from the *test* seeds by default, disjoint from the
+//! *selection* seeds training picked `best` on (`docir_policy::eval`); the set used is
+//! printed. Results do not depend on `--envs` (every episode has its own seed and every
+//! observation is forwarded alone). The last line printed is a JSON object with the
+//! success rate.
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Parser;
-use docir_policy::checkpoint::load_policy;
-use docir_policy::eval::evaluate;
+use docir_policy::checkpoint::{load_policy, resolve};
+use docir_policy::eval::{evaluate_episodes, SeedSet};
 use docir_policy::PolicyError;
 use docir_sim::config::OodMode;
 use docir_sim::env::SimEnv;
@@ -29,9 +34,13 @@ struct Args {
     /// Out-of-distribution variant: unseen-colours | distractors.
     #[arg(long)]
     ood: Option<String>,
-    /// Offset of the evaluation seeds (different offsets: different held-out episodes).
+    /// Offset of the episodes in their seed set, in millions (different offsets: different
+    /// held-out episodes).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seed set: test (reported results) | selection (what training selected best on).
+    #[arg(long, default_value = "test")]
+    seeds: SeedSet,
     /// Environments run in parallel.
     #[arg(long, default_value_t = 25)]
     envs: usize,
@@ -43,7 +52,8 @@ struct Args {
 fn main() -> Result<()> {
     let a = Args::parse();
     let device = docir_policy::device(&a.device)?;
-    let (agent, cfg) = load_policy(&a.checkpoint, &device)?;
+    let resolved = resolve(&a.checkpoint)?;
+    let (agent, cfg) = load_policy(&resolved, &device)?;
     let mut env = cfg.env.clone();
     env.ood = match a.ood.as_deref() {
         None | Some("none") => OodMode::None,
@@ -56,16 +66,34 @@ fn main() -> Result<()> {
         .map(|_| SimEnv::new(env.clone()).map_err(|e| PolicyError::Sim(e.to_string())))
         .collect::<Result<Vec<_>, _>>()?;
     let t0 = std::time::Instant::now();
-    let r = evaluate(
-        &agent,
-        &mut envs,
-        a.episodes,
-        a.seed.wrapping_mul(1_000_000),
-    )?;
+    let first = a
+        .seed
+        .checked_mul(1_000_000)
+        .ok_or_else(|| anyhow::anyhow!("--seed {} is too large", a.seed))?;
+    let (r, episodes) = evaluate_episodes(&agent, &mut envs, a.episodes, a.seeds, first)?;
     let secs = t0.elapsed().as_secs_f64();
+    // FNV-1a over every episode's (success, length), in episode order: equal digests, equal
+    // episodes (compare runs with different --envs).
+    let digest = episodes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, e| {
+        let mut h = h;
+        for b in [u8::from(e.success)]
+            .into_iter()
+            .chain(e.length.to_le_bytes())
+        {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        h
+    });
     println!(
-        "{}: {} / {} successes ({:.1}%), mean return {:.2}, mean length {:.1}, {:.1} s",
-        a.checkpoint.display(),
+        "{} seeds: episodes {}..{} (first seed {})",
+        r.seeds,
+        r.first_index,
+        r.first_index + r.episodes as u64,
+        r.first_seed
+    );
+    println!(
+        "{}: {} / {} successes ({:.1}%), mean return {:.2}, mean length {:.2}, {:.1} s",
+        resolved.display(),
         r.successes,
         r.episodes,
         100.0 * r.success_rate,
@@ -75,6 +103,11 @@ fn main() -> Result<()> {
     );
     let json = serde_json::json!({
         "checkpoint": a.checkpoint.display().to_string(),
+        "resolved": resolved.display().to_string(),
+        "seeds": r.seeds.name(),
+        "first_index": r.first_index,
+        "envs": envs.len(),
+        "episode_digest": format!("{digest:016x}"),
         "method": cfg.policy.obs.method.name(),
         "ood": a.ood.unwrap_or_else(|| "none".into()),
         "episodes": r.episodes,

@@ -5,9 +5,13 @@
 //!     --cubes 2 --plates 1 --steps 2000000 --seed 1 --out runs/docir-pick-varying-2c1p-s1
 //! ```
 //!
-//! Writes `metrics.csv`, `learning_curve.png`, `latest/` and `best/` checkpoints under
-//! `--out`; `--resume` continues a killed run there. The last line printed is a JSON
-//! summary.
+//! Writes `metrics.csv`, `learning_curve.png` and the `latest` and `best` checkpoints
+//! (`latest.json` / `best.json` pointers to `ckpt-*` directories, saved crash-atomically)
+//! under `--out`. `best` is chosen on the *selection* seeds: report `evaluate --checkpoint
+//! OUT/best`, which runs the disjoint *test* seeds, not the `eval` numbers printed here.
+//! `--resume` continues a killed run there (and refuses a run with progress but no
+//! readable checkpoint rather than start over); what it repaired is printed. The last line
+//! printed is a JSON summary.
 
 use std::path::PathBuf;
 
@@ -59,7 +63,8 @@ struct Args {
     /// Episodes per evaluation.
     #[arg(long, default_value_t = 100)]
     eval_episodes: usize,
-    /// Continue the run in --out from its latest checkpoint.
+    /// Continue the run in --out from its latest checkpoint (refused when --out holds
+    /// progress but no readable checkpoint).
     #[arg(long)]
     resume: bool,
     /// Parallel environments (default: PPO config default).
@@ -189,9 +194,12 @@ fn main() -> Result<()> {
             let g = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);
             bar.set_length(p.total_steps);
             bar.set_position(p.global_step);
+            for n in p.notes {
+                bar.println(format!("note: {n}"));
+            }
             let eval = p
                 .last_eval
-                .map(|e| format!("  eval {:.2}", e.success_rate))
+                .map(|e| format!("  selection eval {:.2}", e.success_rate))
                 .unwrap_or_default();
             bar.set_message(format!(
                 "{:.0} steps/s  return {:.2}  success {:.2}{eval}",

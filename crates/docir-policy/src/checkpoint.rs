@@ -11,6 +11,29 @@
 //! header (every tensor's name, shape and dtype) with what the config implies before the
 //! network is built, reporting all mismatches at once, and rejects a weight tensor holding
 //! NaN or ±∞ ([`PolicyError::NonFiniteWeight`]).
+//!
+//! # A run's checkpoints
+//!
+//! A training run keeps two slots, `latest` (what `--resume` continues) and `best`
+//! (selected on the selection seeds, [`crate::eval`]), each a pointer file naming a
+//! checkpoint directory beside it:
+//!
+//! ```text
+//! OUT/
+//!   latest.json                  {"checkpoint": "ckpt-latest-000000012288", "global_step": 12288}
+//!   best.json                    {"checkpoint": "ckpt-best-000000008192", ...}
+//!   ckpt-latest-000000012288/    model.safetensors, config.json, optimizer.safetensors, state.json
+//!   ckpt-best-000000008192/
+//!   latest -> ckpt-latest-000000012288, best -> ckpt-best-000000008192   (Unix symlinks)
+//! ```
+//!
+//! [`save_slot`] writes a new checkpoint into a fresh directory, fsyncs it, switches the
+//! pointer with one `rename` and only then removes the older copies, so a kill at any
+//! moment leaves the slot holding a complete checkpoint, the previous one or the new
+//! ([`SAVE_STEPS`]). `OUT/best` and `OUT/latest` still name the checkpoints on a command
+//! line: [`resolve`] follows the pointer, and on Unix they are also symlinks following it,
+//! for tools that open them as directories. Runs written before pointers (`OUT/latest/` and `OUT/best/`
+//! directories) load as they are, and move to the pointer layout at their next save.
 
 use alloc::collections::BTreeMap;
 use alloc::string::{String, ToString};
@@ -64,9 +87,41 @@ pub struct TrainState {
     pub elapsed_s: f64,
 }
 
+/// Writes `bytes` to `path` (created or truncated) and fsyncs it.
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write as _;
+    let mut f = std::fs::File::create(path).map_err(|e| PolicyError::io(path, e))?;
+    f.write_all(bytes)
+        .and_then(|()| f.sync_all())
+        .map_err(|e| PolicyError::io(path, e))
+}
+
+/// Fsyncs a file written by someone else (candle's safetensors writer).
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| PolicyError::io(path, e))
+}
+
+/// Fsyncs a directory, so that the entries created, renamed or removed in it are durable
+/// (a no-op where directories cannot be opened, off Unix).
+pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        std::fs::File::open(dir)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| PolicyError::io(dir, e))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = dir;
+        Ok(())
+    }
+}
+
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| PolicyError::format(path, e))?;
-    std::fs::write(path, text).map_err(|e| PolicyError::io(path, e))
+    write_synced(path, text.as_bytes())
 }
 
 /// Largest JSON file (`config.json`, `state.json`) read, in bytes.
@@ -93,7 +148,8 @@ fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
     candle_core::safetensors::save(tensors, path).map_err(|e| PolicyError::Format {
         path: path.to_path_buf(),
         message: e.to_string(),
-    })
+    })?;
+    sync_file(path)
 }
 
 fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
@@ -109,9 +165,10 @@ fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>>
     })
 }
 
-/// Writes the files into a temporary sibling directory and renames it over `dir`, so a
-/// kill mid-save never leaves a half-written checkpoint.
-fn atomic_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+/// Writes a standalone checkpoint directory: the files into a fresh sibling, fsynced, then
+/// renamed into place (an existing `dir` is moved aside first, so replacing one is two
+/// renames and not crash-atomic: a run's checkpoints go through [`save_slot`] instead).
+fn replace_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| PolicyError::io(parent, e))?;
     let name = dir
@@ -123,21 +180,24 @@ fn atomic_dir(dir: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()>
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
     write(&tmp)?;
+    sync_dir(&tmp)?;
     let _ = std::fs::remove_dir_all(&old);
     if dir.exists() {
         std::fs::rename(dir, &old).map_err(|e| PolicyError::io(dir, e))?;
     }
     std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
+    sync_dir(parent)?;
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }
 
-/// Saves a policy's weights and config into `dir` (created or replaced).
+/// Saves a policy's weights and config into the standalone directory `dir` (created or
+/// replaced; every file fsynced).
 ///
 /// # Errors
 /// I/O and serialisation errors.
 pub fn save_policy(dir: &Path, agent: &ActorCritic, env: &EnvConfig) -> Result<()> {
-    atomic_dir(dir, |d| write_policy(d, agent, env))
+    replace_dir(dir, |d| write_policy(d, agent, env))
 }
 
 fn write_policy(dir: &Path, agent: &ActorCritic, env: &EnvConfig) -> Result<()> {
@@ -156,7 +216,62 @@ fn write_policy(dir: &Path, agent: &ActorCritic, env: &EnvConfig) -> Result<()> 
     )
 }
 
-/// Saves a training checkpoint: the policy plus optimiser state and counters.
+/// What a training checkpoint holds, to be written file by file.
+struct TrainingSnapshot<'a> {
+    ppo: &'a Ppo,
+    env: &'a EnvConfig,
+    best_eval: Option<(f64, u64)>,
+    elapsed_s: f64,
+}
+
+impl TrainingSnapshot<'_> {
+    /// The files, in the order a save writes them.
+    const FILES: [&'static str; 4] = [MODEL_FILE, CONFIG_FILE, OPTIMIZER_FILE, STATE_FILE];
+
+    /// Writes (and fsyncs) one of [`Self::FILES`] into `dir`.
+    fn write(&self, dir: &Path, file: &str) -> Result<()> {
+        let ppo = self.ppo;
+        let path = dir.join(file);
+        match file {
+            MODEL_FILE => {
+                let tensors: HashMap<String, Tensor> = ppo
+                    .agent
+                    .named_vars()
+                    .into_iter()
+                    .map(|(k, v)| (k, v.as_tensor().clone()))
+                    .collect();
+                save_tensors(&path, &tensors)
+            }
+            CONFIG_FILE => write_json(
+                &path,
+                &CheckpointConfig {
+                    policy: ppo.agent.config().clone(),
+                    env: self.env.clone(),
+                },
+            ),
+            OPTIMIZER_FILE => {
+                let moments: HashMap<String, Tensor> = ppo.optimizer.state()?.into_iter().collect();
+                save_tensors(&path, &moments)
+            }
+            _ => write_json(
+                &path,
+                &TrainState {
+                    ppo: ppo.cfg.clone(),
+                    global_step: ppo.global_step,
+                    iteration: ppo.iteration,
+                    optimizer_steps: ppo.optimizer.steps(),
+                    rng: ppo.rng_state(),
+                    best_eval: self.best_eval,
+                    elapsed_s: self.elapsed_s,
+                },
+            ),
+        }
+    }
+}
+
+/// Saves a training checkpoint (the policy plus optimiser state and counters) into the
+/// standalone directory `dir`, created or replaced. A run's `latest` and `best` are saved
+/// with [`save_slot`], which is crash-atomic.
 ///
 /// # Errors
 /// I/O and serialisation errors.
@@ -167,24 +282,381 @@ pub fn save_training(
     best_eval: Option<(f64, u64)>,
     elapsed_s: f64,
 ) -> Result<()> {
-    atomic_dir(dir, |d| {
-        write_policy(d, &ppo.agent, env)?;
-        let moments: HashMap<String, Tensor> = ppo.optimizer.state()?.into_iter().collect();
-        let t = ppo.optimizer.steps();
-        save_tensors(&d.join(OPTIMIZER_FILE), &moments)?;
-        write_json(
-            &d.join(STATE_FILE),
-            &TrainState {
-                ppo: ppo.cfg.clone(),
-                global_step: ppo.global_step,
-                iteration: ppo.iteration,
-                optimizer_steps: t,
-                rng: ppo.rng_state(),
-                best_eval,
-                elapsed_s,
-            },
-        )
+    let snap = TrainingSnapshot {
+        ppo,
+        env,
+        best_eval,
+        elapsed_s,
+    };
+    replace_dir(dir, |d| {
+        TrainingSnapshot::FILES
+            .iter()
+            .try_for_each(|f| snap.write(d, f))
     })
+}
+
+/// A training run's checkpoint slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Slot {
+    /// The newest training checkpoint, which `--resume` continues from.
+    Latest,
+    /// The checkpoint with the best evaluation success on the selection seeds so far.
+    Best,
+}
+
+impl Slot {
+    /// Both slots.
+    pub const ALL: [Slot; 2] = [Slot::Latest, Slot::Best];
+
+    /// `latest` or `best`: the slot's name, and the name a run's checkpoint is given by on
+    /// the command line (`OUT/best`), which [`resolve`] turns into its directory.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Slot::Latest => "latest",
+            Slot::Best => "best",
+        }
+    }
+
+    /// The slot's pointer file in the run directory: `latest.json`, `best.json`.
+    pub fn pointer(self, run: &Path) -> PathBuf {
+        run.join(alloc::format!("{}.json", self.name()))
+    }
+
+    /// The prefix of the slot's checkpoint directories: `ckpt-latest-`, `ckpt-best-`.
+    fn prefix(self) -> String {
+        alloc::format!("ckpt-{}-", self.name())
+    }
+
+    /// The old layout's directory for the slot (`latest/`), and the two its interrupted
+    /// saves could leave (`.latest.tmp/`, `.latest.old/`).
+    fn legacy(self, run: &Path) -> [PathBuf; 3] {
+        let n = self.name();
+        [
+            run.join(n),
+            run.join(alloc::format!(".{n}.tmp")),
+            run.join(alloc::format!(".{n}.old")),
+        ]
+    }
+}
+
+/// What a slot's pointer file (`latest.json`, `best.json`) holds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Pointer {
+    /// The checkpoint directory, a sibling of the pointer: `ckpt-latest-000000012288`.
+    pub checkpoint: String,
+    /// The checkpoint's env step count.
+    pub global_step: u64,
+}
+
+/// Reads a slot's pointer: `None` when the run has none (a fresh run, or the old layout).
+///
+/// # Errors
+/// I/O and parse errors; [`PolicyError::Format`] for a pointer naming anything but one of
+/// the slot's checkpoint directories (a pointer is untrusted input).
+pub fn read_pointer(run: &Path, slot: Slot) -> Result<Option<Pointer>> {
+    let path = slot.pointer(run);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let p: Pointer = read_json(&path)?;
+    let name_ok = p.checkpoint.starts_with(&slot.prefix())
+        && p.checkpoint
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    if !name_ok {
+        return Err(PolicyError::format(
+            &path,
+            alloc::format!(
+                "names {:?}, not a {}* checkpoint directory",
+                p.checkpoint,
+                slot.prefix()
+            ),
+        ));
+    }
+    Ok(Some(p))
+}
+
+/// The directory a run's slot holds: the one its pointer names, else (a run written before
+/// pointers) the old layout's `latest/` or `best/` directory; `None` when there is neither.
+///
+/// # Errors
+/// As [`read_pointer`]; [`PolicyError::Format`] when the pointer names a directory that is
+/// not there.
+pub fn slot_dir(run: &Path, slot: Slot) -> Result<Option<PathBuf>> {
+    if let Some(p) = read_pointer(run, slot)? {
+        let dir = run.join(&p.checkpoint);
+        if !dir.is_dir() {
+            return Err(PolicyError::format(
+                slot.pointer(run),
+                alloc::format!("names {}, which is not there", dir.display()),
+            ));
+        }
+        return Ok(Some(dir));
+    }
+    let [legacy, ..] = slot.legacy(run);
+    Ok(legacy.is_dir().then_some(legacy))
+}
+
+/// The checkpoint directory a path given by a user names: `OUT/best` or `OUT/latest` of a
+/// run follow the run's pointer (`OUT/best.json`); any other path, and a run of the old
+/// layout (`OUT/best/` a directory), is itself.
+///
+/// # Errors
+/// As [`slot_dir`]; [`PolicyError::Config`] for a run directory itself (name one of its
+/// slots).
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    let name = path.file_name().and_then(|n| n.to_str());
+    let parent = path.parent().unwrap_or(Path::new("."));
+    for slot in Slot::ALL {
+        if name == Some(slot.name()) && slot.pointer(parent).exists() {
+            if let Some(dir) = slot_dir(parent, slot)? {
+                return Ok(dir);
+            }
+        }
+    }
+    if !path.join(CONFIG_FILE).exists() && Slot::ALL.iter().any(|s| s.pointer(path).exists()) {
+        return Err(PolicyError::Config(alloc::format!(
+            "{} is a training run, not a checkpoint: name {}/best (selected on the selection \
+             seeds) or {}/latest",
+            path.display(),
+            path.display(),
+            path.display()
+        )));
+    }
+    Ok(path.to_path_buf())
+}
+
+/// The steps of a [`save_slot`], in order; a kill can land between any two. Up to and
+/// including step 7 the slot still holds the previous checkpoint; from step 8 (the
+/// commit: one `rename`, [`SAVE_COMMIT_STEP`]) on, the new one.
+pub const SAVE_STEPS: [&str; 10] = [
+    "create a fresh ckpt-<slot>-<step> directory",
+    "write and fsync model.safetensors",
+    "write and fsync config.json",
+    "write and fsync optimizer.safetensors",
+    "write and fsync state.json",
+    "fsync the checkpoint directory and the run directory",
+    "write and fsync the pointer's temporary file .<slot>.json.tmp",
+    "rename .<slot>.json.tmp over <slot>.json (the commit), fsync the run directory",
+    "point the symlink <slot> at the new directory (a symlink renamed over the old one)",
+    "remove the slot's older copies (other ckpt-<slot>-*, the old layout's <slot>/)",
+];
+
+/// Step of [`SAVE_STEPS`] from which the new checkpoint is the slot's (1-based): after
+/// steps `1..SAVE_COMMIT_STEP` the slot holds the previous checkpoint.
+pub const SAVE_COMMIT_STEP: usize = 8;
+
+/// Saves a training checkpoint into a run's `slot`, crash-atomically: the checkpoint goes
+/// into a fresh, uniquely named directory `ckpt-<slot>-<step>` (every file and the
+/// directory fsynced), then the slot's pointer `<slot>.json` is switched to it with one
+/// `rename` (the pointer written to a temporary file and fsynced first, the run
+/// directory fsynced after), and only then are the slot's older copies removed, the old
+/// layout's `<slot>/` directory included. A kill at any moment leaves the slot holding
+/// either the previous complete checkpoint or the new one ([`SAVE_STEPS`]). Returns the
+/// new checkpoint's directory.
+///
+/// On Unix a symlink `OUT/<slot>` follows the pointer (renamed into place after the
+/// commit, before the older copies go), for tools that open `OUT/best` as a directory
+/// without [`resolve`]; the pointer is the authority. Migrating an old-layout run, the
+/// symlink can only take the `best/` directory's name once that is removed: a kill
+/// between the two leaves no `OUT/best` entry, the pointer still naming the new checkpoint.
+///
+/// # Errors
+/// I/O and serialisation errors.
+pub fn save_slot(
+    run: &Path,
+    slot: Slot,
+    ppo: &Ppo,
+    env: &EnvConfig,
+    best_eval: Option<(f64, u64)>,
+    elapsed_s: f64,
+) -> Result<PathBuf> {
+    let snap = TrainingSnapshot {
+        ppo,
+        env,
+        best_eval,
+        elapsed_s,
+    };
+    save_slot_until(run, slot, &snap, SAVE_STEPS.len())
+}
+
+/// [`save_slot`] stopping after step `last` of [`SAVE_STEPS`], as a kill there would (the
+/// fault-injection point of the tests; `SAVE_STEPS.len()` for a whole save).
+fn save_slot_until(
+    run: &Path,
+    slot: Slot,
+    snap: &TrainingSnapshot<'_>,
+    last: usize,
+) -> Result<PathBuf> {
+    std::fs::create_dir_all(run).map_err(|e| PolicyError::io(run, e))?;
+    let step = snap.ppo.global_step;
+    // 1: a name no directory has (a leftover of an interrupted save may hold the first).
+    let base = alloc::format!("{}{step:012}", slot.prefix());
+    let mut name = base.clone();
+    let mut k = 0u32;
+    while std::fs::symlink_metadata(run.join(&name)).is_ok() {
+        k += 1;
+        name = alloc::format!("{base}-{k}");
+    }
+    let dir = run.join(&name);
+    std::fs::create_dir(&dir).map_err(|e| PolicyError::io(&dir, e))?;
+    let mut done = 1;
+    // 2-5: the files.
+    for file in TrainingSnapshot::FILES {
+        if done >= last {
+            return Ok(dir);
+        }
+        snap.write(&dir, file)?;
+        done += 1;
+    }
+    if done >= last {
+        return Ok(dir);
+    }
+    // 6: the directory's entries, and the directory's own entry in the run.
+    sync_dir(&dir)?;
+    sync_dir(run)?;
+    done += 1;
+    if done >= last {
+        return Ok(dir);
+    }
+    // 7: the pointer, beside its final name.
+    let pointer = slot.pointer(run);
+    let tmp = run.join(alloc::format!(".{}.json.tmp", slot.name()));
+    write_json(
+        &tmp,
+        &Pointer {
+            checkpoint: name.clone(),
+            global_step: step,
+        },
+    )?;
+    done += 1;
+    if done >= last {
+        return Ok(dir);
+    }
+    // 8: the commit.
+    std::fs::rename(&tmp, &pointer).map_err(|e| PolicyError::io(&pointer, e))?;
+    sync_dir(run)?;
+    done += 1;
+    if done >= last {
+        return Ok(dir);
+    }
+    // 9: the convenience symlink (not where an old-layout directory still has the name).
+    let linked = link_slot(run, slot, &name)?;
+    done += 1;
+    if done >= last {
+        return Ok(dir);
+    }
+    // 10: the older copies, no longer named by anything.
+    remove_older_copies(run, slot, &name)?;
+    if !linked {
+        link_slot(run, slot, &name)?;
+    }
+    Ok(dir)
+}
+
+/// Whether `path` is a directory itself, not a symlink to one (the old layout's slot).
+fn is_real_dir(path: &Path) -> bool {
+    std::fs::symlink_metadata(path).is_ok_and(|m| m.is_dir())
+}
+
+/// Points the symlink `run/<slot>` at `target` by renaming a fresh symlink over it; `false`
+/// (nothing done) where a real directory has the name (an old-layout run).
+#[cfg(unix)]
+fn link_slot(run: &Path, slot: Slot, target: &str) -> Result<bool> {
+    let link = run.join(slot.name());
+    if is_real_dir(&link) {
+        return Ok(false);
+    }
+    let tmp = run.join(alloc::format!(".{}.link.tmp", slot.name()));
+    let _ = std::fs::remove_file(&tmp);
+    std::os::unix::fs::symlink(target, &tmp).map_err(|e| PolicyError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &link).map_err(|e| PolicyError::io(&link, e))?;
+    sync_dir(run)?;
+    Ok(true)
+}
+
+#[cfg(not(unix))]
+fn link_slot(_run: &Path, _slot: Slot, _target: &str) -> Result<bool> {
+    Ok(true)
+}
+
+/// Removes a slot's checkpoint directories other than `keep`, and the old layout's.
+fn remove_older_copies(run: &Path, slot: Slot, keep: &str) -> Result<()> {
+    let prefix = slot.prefix();
+    let entries = std::fs::read_dir(run).map_err(|e| PolicyError::io(run, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| PolicyError::io(run, e))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if name.starts_with(&prefix) && name != keep {
+            remove_dir(&entry.path())?;
+        }
+    }
+    for legacy in slot.legacy(run) {
+        if is_real_dir(&legacy) {
+            remove_dir(&legacy)?;
+        }
+    }
+    sync_dir(run)
+}
+
+fn remove_dir(path: &Path) -> Result<()> {
+    match std::fs::remove_dir_all(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(PolicyError::io(path, e)),
+        _ => Ok(()),
+    }
+}
+
+/// Every checkpoint-like entry of a run directory, described for a person: the pointers
+/// and what they name, the `ckpt-*` directories, the old layout's `latest/` and `best/`
+/// and their interrupted saves' `.latest.tmp/` and `.latest.old/`, each with the step its
+/// `state.json` records, or why it has none. Empty for a directory without any.
+pub fn describe_checkpoints(run: &Path) -> Vec<String> {
+    let state = |dir: &Path| match read_train_state(dir) {
+        Ok(s) => alloc::format!("step {}", s.global_step),
+        Err(e) => alloc::format!("no readable state: {e}"),
+    };
+    let mut out = Vec::new();
+    for slot in Slot::ALL {
+        let p = slot.pointer(run);
+        if p.exists() {
+            out.push(match read_pointer(run, slot) {
+                Ok(Some(ptr)) => alloc::format!("{} -> {}", p.display(), ptr.checkpoint),
+                Ok(None) => p.display().to_string(),
+                Err(e) => alloc::format!("{} (unreadable: {e})", p.display()),
+            });
+        }
+        for legacy in slot.legacy(run) {
+            if is_real_dir(&legacy) {
+                out.push(alloc::format!("{}/ ({})", legacy.display(), state(&legacy)));
+            }
+        }
+    }
+    let mut ckpts: Vec<PathBuf> = std::fs::read_dir(run)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("ckpt-"))
+        })
+        .collect();
+    ckpts.sort();
+    for c in ckpts {
+        out.push(alloc::format!("{}/ ({})", c.display(), state(&c)));
+    }
+    out
+}
+
+/// Reads a training checkpoint's `state.json`.
+///
+/// # Errors
+/// I/O and parse errors naming the file.
+pub fn read_train_state(dir: &Path) -> Result<TrainState> {
+    read_json(&dir.join(STATE_FILE))
 }
 
 /// Reads `config.json` of a checkpoint and validates it: the policy config
@@ -381,9 +853,13 @@ pub fn load_weights(agent: &ActorCritic, path: &Path) -> Result<()> {
 /// (tensor names and shapes against the config, before building), the network built,
 /// [`load_weights`] (again names and shapes, and every value finite).
 ///
+/// `dir` may name a run's slot, `OUT/best` or `OUT/latest`: the checkpoint its pointer
+/// names is loaded ([`resolve`]).
+///
 /// # Errors
-/// As [`load_config`], [`check_weights_header`] and [`load_weights`].
+/// As [`resolve`], [`load_config`], [`check_weights_header`] and [`load_weights`].
 pub fn load_policy(dir: &Path, device: &Device) -> Result<(ActorCritic, CheckpointConfig)> {
+    let dir = &resolve(dir)?;
     let cfg = load_config(dir)?;
     let weights = dir.join(MODEL_FILE);
     check_weights_header(&cfg.policy, &weights)?;
@@ -399,7 +875,7 @@ pub fn load_policy(dir: &Path, device: &Device) -> Result<(ActorCritic, Checkpoi
 /// As [`load_weights`]; a missing or mismatched optimiser state.
 pub fn load_training(dir: &Path, ppo: &mut Ppo) -> Result<TrainState> {
     load_weights(&ppo.agent, &dir.join(MODEL_FILE))?;
-    let state: TrainState = read_json(&dir.join(STATE_FILE))?;
+    let state = read_train_state(dir)?;
     let moments = load_tensors(&dir.join(OPTIMIZER_FILE), ppo.agent.device())?;
     let moments: Vec<(String, Tensor)> = moments.into_iter().collect();
     ppo.optimizer
@@ -412,7 +888,9 @@ pub fn load_training(dir: &Path, ppo: &mut Ppo) -> Result<TrainState> {
     Ok(state)
 }
 
-/// The `latest/` and `best/` checkpoint directories of a run.
+/// The names of a run's `latest` and `best` checkpoints, `OUT/latest` and `OUT/best`: what
+/// [`load_policy`] and [`resolve`] take (they follow the pointers); [`slot_dir`] gives the
+/// directories themselves.
 pub fn run_dirs(out: &Path) -> (PathBuf, PathBuf) {
     (out.join("latest"), out.join("best"))
 }
@@ -421,6 +899,7 @@ pub fn run_dirs(out: &Path) -> (PathBuf, PathBuf) {
 mod tests {
     use super::*;
     use crate::obs::{Method, ObsBatch, ObsSpec};
+    use crate::ppo::PpoConfig;
 
     /// A fresh, empty temporary directory for one test.
     fn tmp(name: &str) -> PathBuf {
@@ -586,6 +1065,214 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         load_policy(&dir, &Device::Cpu).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A small PPO run whose checkpoint records `step`, its network from `seed`.
+    fn small_ppo(seed: u64, step: u64) -> Ppo {
+        let mut spec = ObsSpec::new(Method::State, 16, 16, 2);
+        spec.state_dim = 6;
+        let mut cfg = PolicyConfig::new(spec);
+        cfg.hidden = alloc::vec![16, 16];
+        let agent = ActorCritic::new(cfg, &Device::Cpu, seed).unwrap();
+        let ppo_cfg = PpoConfig {
+            total_timesteps: 64,
+            num_envs: 2,
+            num_steps: 8,
+            num_minibatches: 2,
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::new(ppo_cfg, agent).unwrap();
+        ppo.global_step = step;
+        ppo.iteration = step / 16;
+        ppo
+    }
+
+    /// The step a run's slot holds, after loading it all (weights, optimiser, state) into
+    /// a fresh run and checking the weights are those of the network from `seeds[k]`.
+    fn loaded(run: &Path, slot: Slot, seeds: &[(u64, u64)]) -> Option<u64> {
+        let dir = slot_dir(run, slot).unwrap()?;
+        let mut fresh = small_ppo(999, 0);
+        let state = load_training(&dir, &mut fresh).unwrap();
+        let (seed, _) = seeds
+            .iter()
+            .find(|(_, step)| *step == state.global_step)
+            .expect("a step some save wrote");
+        let want = small_ppo(*seed, 0);
+        let w = |p: &Ppo| -> Vec<f32> {
+            p.agent.named_vars()[0]
+                .1
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        assert_eq!(w(&fresh), w(&want), "weights of step {}", state.global_step);
+        // What a user names on a command line loads the same checkpoint.
+        let (agent, _) = load_policy(&run.join(slot.name()), &Device::Cpu).unwrap();
+        let p = agent.named_vars()[0].1.as_tensor().flatten_all().unwrap();
+        assert_eq!(p.to_vec1::<f32>().unwrap(), w(&want));
+        Some(state.global_step)
+    }
+
+    /// Truncates every file under `path` (or `path` itself) to half: what a crash before
+    /// the data reached the disk could leave of files nothing has fsynced or committed.
+    fn tear(path: &Path) {
+        if path.is_dir() {
+            for e in std::fs::read_dir(path).unwrap() {
+                tear(&e.unwrap().path());
+            }
+        } else if path.is_file() {
+            let bytes = std::fs::read(path).unwrap();
+            std::fs::write(path, &bytes[..bytes.len() / 2]).unwrap();
+        }
+    }
+
+    #[derive(Debug, Clone, Copy)]
+    enum Start {
+        Empty,
+        Pointer,
+        Legacy,
+    }
+
+    #[test]
+    fn a_save_killed_after_any_step_leaves_the_old_or_the_new_checkpoint() {
+        let env = EnvConfig::default();
+        let (old, new, next) = ((1, 100), (2, 200), (3, 300));
+        let seeds = [old, new, next];
+        for start in [Start::Empty, Start::Pointer, Start::Legacy] {
+            for k in 1..=SAVE_STEPS.len() {
+                let run = tmp(&alloc::format!("kill-{start:?}-{k}"));
+                let had_old = match start {
+                    Start::Empty => false,
+                    Start::Pointer => {
+                        save_slot(
+                            &run,
+                            Slot::Latest,
+                            &small_ppo(old.0, old.1),
+                            &env,
+                            None,
+                            0.0,
+                        )
+                        .unwrap();
+                        true
+                    }
+                    Start::Legacy => {
+                        // The old layout: a run's `latest/` directory.
+                        let ppo = small_ppo(old.0, old.1);
+                        save_training(&run.join("latest"), &ppo, &env, None, 0.0).unwrap();
+                        true
+                    }
+                };
+                let ppo = small_ppo(new.0, new.1);
+                let snap = TrainingSnapshot {
+                    ppo: &ppo,
+                    env: &env,
+                    best_eval: None,
+                    elapsed_s: 0.0,
+                };
+                let dir = save_slot_until(&run, Slot::Latest, &snap, k).unwrap();
+                if k < SAVE_COMMIT_STEP {
+                    // Nothing fsynced or committed may have survived whole.
+                    tear(&dir);
+                    tear(&run.join(".latest.json.tmp"));
+                }
+                let got = loaded(&run, Slot::Latest, &seeds);
+                let want = if k >= SAVE_COMMIT_STEP {
+                    Some(new.1)
+                } else if had_old {
+                    Some(old.1)
+                } else {
+                    None
+                };
+                assert_eq!(
+                    got,
+                    want,
+                    "{start:?}, killed after step {k}: {}",
+                    SAVE_STEPS[k - 1]
+                );
+                // The next save goes through and leaves one copy.
+                save_slot(
+                    &run,
+                    Slot::Latest,
+                    &small_ppo(next.0, next.1),
+                    &env,
+                    None,
+                    0.0,
+                )
+                .unwrap();
+                assert_eq!(loaded(&run, Slot::Latest, &seeds), Some(next.1));
+                let mut names: Vec<String> = std::fs::read_dir(&run)
+                    .unwrap()
+                    .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                    .collect();
+                names.sort();
+                let mut want_names = alloc::vec!["ckpt-latest-000000000300", "latest.json"];
+                if cfg!(unix) {
+                    want_names.insert(1, "latest");
+                }
+                assert_eq!(names, want_names, "{start:?}, {k}");
+                #[cfg(unix)]
+                assert_eq!(
+                    std::fs::read_link(run.join("latest")).unwrap(),
+                    Path::new("ckpt-latest-000000000300")
+                );
+                let _ = std::fs::remove_dir_all(&run);
+            }
+        }
+    }
+
+    #[test]
+    fn best_and_latest_are_separate_slots() {
+        let run = tmp("slots");
+        let env = EnvConfig::default();
+        save_slot(
+            &run,
+            Slot::Best,
+            &small_ppo(1, 100),
+            &env,
+            Some((0.5, 100)),
+            0.0,
+        )
+        .unwrap();
+        save_slot(&run, Slot::Latest, &small_ppo(2, 100), &env, None, 0.0).unwrap();
+        save_slot(&run, Slot::Latest, &small_ppo(3, 200), &env, None, 0.0).unwrap();
+        let seeds = [(1, 100), (3, 200)];
+        let best = slot_dir(&run, Slot::Best).unwrap().unwrap();
+        assert_eq!(read_train_state(&best).unwrap().best_eval, Some((0.5, 100)));
+        assert_eq!(loaded(&run, Slot::Latest, &seeds), Some(200));
+        // The same step saved twice (a redone iteration) gets a fresh directory.
+        let d1 = save_slot(&run, Slot::Best, &small_ppo(1, 100), &env, None, 0.0).unwrap();
+        assert_ne!(d1, best);
+        assert!(!best.exists(), "the older copy is removed");
+        assert_eq!(loaded(&run, Slot::Best, &seeds), Some(100));
+        let _ = std::fs::remove_dir_all(&run);
+    }
+
+    #[test]
+    fn pointers_are_untrusted_and_a_run_is_not_a_checkpoint() {
+        let run = tmp("pointer");
+        let env = EnvConfig::default();
+        save_slot(&run, Slot::Latest, &small_ppo(1, 100), &env, None, 0.0).unwrap();
+        // A run directory itself is not a checkpoint: the error says what to name.
+        let err = load_policy(&run, &Device::Cpu).unwrap_err();
+        assert!(matches!(err, PolicyError::Config(_)), "{err:?}");
+        assert!(err.to_string().contains("/best"), "{err}");
+        for bad in [
+            r#"{"checkpoint": "../elsewhere", "global_step": 1}"#,
+            r#"{"checkpoint": "ckpt-best-000000000100", "global_step": 1}"#,
+            r#"{"checkpoint": "ckpt-latest-000000000999", "global_step": 1}"#,
+            r#"{"checkpoint": "ckpt-latest-0000"#,
+        ] {
+            std::fs::write(Slot::Latest.pointer(&run), bad).unwrap();
+            let err = slot_dir(&run, Slot::Latest).unwrap_err();
+            assert!(matches!(err, PolicyError::Format { .. }), "{bad}: {err:?}");
+            assert!(
+                load_policy(&run.join("latest"), &Device::Cpu).is_err(),
+                "{bad}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&run);
     }
 
     #[test]

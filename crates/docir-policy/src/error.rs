@@ -1,6 +1,7 @@
 //! The crate's error type.
 
 use alloc::string::String;
+use alloc::vec::Vec;
 use std::path::PathBuf;
 
 /// Everything that can go wrong while building, training, saving or loading a policy.
@@ -86,6 +87,35 @@ pub enum PolicyError {
         path: PathBuf,
         /// What plotters reported.
         message: String,
+    },
+    /// `--resume` found a run's progress but no checkpoint it can continue from: it refuses
+    /// rather than start over from step 0 in a directory that holds a run.
+    #[error(
+        "cannot resume {dir}: it holds progress ({}) but no readable checkpoint to continue \
+         from: {reason}. Refusing to start over from step 0: make a complete checkpoint the \
+         run's latest (rename its directory to latest/), or move the run aside and start \
+         afresh",
+        .found.join("; ")
+    )]
+    NoCheckpointToResume {
+        /// The run directory.
+        dir: PathBuf,
+        /// What was found: `metrics.csv` rows, pointers, checkpoint directories (with the
+        /// step each records, or why it has none).
+        found: Vec<String>,
+        /// Why none of it can be resumed from.
+        reason: String,
+    },
+    /// A line of `metrics.csv` other than the last is malformed: not a torn write, so it is
+    /// not repaired.
+    #[error("{path}: line {line} is corrupt ({what}); only a torn last line is repaired")]
+    CorruptMetrics {
+        /// The metrics file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong with it.
+        what: String,
     },
     /// The requested device is not available in this build.
     #[error("device {0:?} is not available: {1}")]

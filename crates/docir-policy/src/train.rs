@@ -1,15 +1,33 @@
-//! A training run on disk: PPO iterations, periodic evaluation, `latest/` and `best/`
+//! A training run on disk: PPO iterations, periodic evaluation, `latest` and `best`
 //! checkpoints, `metrics.csv` and `learning_curve.png` under one output directory, and
 //! resume after a kill. The `train` example is a thin command line over [`run`].
 //!
 //! ```text
 //! OUT/
 //!   run.json              the options the run was started with
-//!   metrics.csv           one row per iteration (appended on resume)
+//!   metrics.csv           one row per iteration (one series: see resume below)
 //!   learning_curve.png    rewritten as training goes
-//!   latest/               training checkpoint (weights, config, optimizer, counters)
-//!   best/                 the checkpoint with the best evaluation success so far
+//!   latest.json           -> ckpt-latest-<step>/: training checkpoint (weights, config,
+//!                            optimizer, counters)
+//!   best.json             -> ckpt-best-<step>/: the checkpoint with the best evaluation
+//!                            success on the selection seeds so far
+//!   summary.json          how the run ended
 //! ```
+//!
+//! Checkpoint saves are crash-atomic ([`checkpoint::save_slot`]). `OUT/latest` and
+//! `OUT/best` name the checkpoints for `evaluate` ([`checkpoint::resolve`]).
+//!
+//! **Selection and test.** The periodic evaluation, which picks `best`, runs the
+//! *selection* seeds ([`SeedSet::Selection`]); its numbers (`eval/*` in `metrics.csv`,
+//! `best_eval`, `final_eval`) are biased upwards for the checkpoint they chose and are not
+//! results. Report `evaluate` on the *test* seeds, its default.
+//!
+//! **Resume.** With `resume`, a run continues from `latest`; `metrics.csv` is repaired (a
+//! torn last line dropped) and cut back to the checkpoint's step, so the redone iterations
+//! are not logged twice. A directory with progress (`metrics.csv` rows, a pointer or any
+//! checkpoint directory) but no readable `latest` is refused
+//! ([`PolicyError::NoCheckpointToResume`]) rather than restarted from step 0. A fresh run
+//! saves a step-0 `latest` before its first row, so only damage leads there.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
@@ -22,9 +40,9 @@ use docir_sim::env::Env;
 use serde::{Deserialize, Serialize};
 
 use crate::actor_critic::{ActorCritic, PolicyConfig};
-use crate::checkpoint::{self, run_dirs};
-use crate::eval::{evaluate, train_seed_base, EvalResult};
-use crate::metrics::{dedup_resumed, read_metrics, MetricsLog};
+use crate::checkpoint::{self, Slot};
+use crate::eval::{evaluate_set, train_seed_base, EvalResult, SeedSet};
+use crate::metrics::{self, dedup_resumed, read_metrics, MetricsLog};
 use crate::plot::plot_learning_curve;
 use crate::ppo::{Metrics, Ppo, PpoConfig};
 use crate::venv::EnvPool;
@@ -80,6 +98,9 @@ pub struct Progress<'a> {
     pub last_eval: Option<EvalResult>,
     /// Best evaluation success so far and its step.
     pub best_eval: Option<(f64, u64)>,
+    /// What resuming repaired or noticed (a torn `metrics.csv` line dropped, rows cut back
+    /// to the checkpoint): for the person running it; empty but on the first iteration.
+    pub notes: &'a [String],
 }
 
 /// How a run ended.
@@ -89,12 +110,15 @@ pub struct RunSummary {
     pub global_step: u64,
     /// Wall-clock seconds (all segments of a resumed run).
     pub elapsed_s: f64,
-    /// Final evaluation.
+    /// Final evaluation (selection seeds: not a result to report).
     pub final_eval: Option<EvalResult>,
-    /// Best evaluation success and its step.
+    /// Best evaluation success and its step (selection seeds: not a result to report).
     pub best_eval: Option<(f64, u64)>,
     /// The output directory.
     pub out: PathBuf,
+    /// What resuming repaired or noticed.
+    #[serde(default)]
+    pub notes: Vec<String>,
 }
 
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
@@ -105,14 +129,17 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
 /// Trains (or, with `resume`, continues) a run in `out`. `make_env` builds one
 /// environment from the run's env config; `progress` is called after every iteration.
 ///
-/// A fresh run refuses a directory that already holds one (pass `resume`; with no
-/// checkpoint there yet, `resume` starts afresh and appends to `metrics.csv`). A resumed run
-/// takes the network, env and PPO config from `out/run.json` (only
-/// `ppo.total_timesteps` may grow, from `opts`), reloads `latest/`, restarts the env
-/// episodes with new seeds and appends to `metrics.csv`.
+/// A fresh run refuses a directory that already holds one (pass `resume`). With `resume`:
+/// a directory without progress starts afresh; one whose `latest` checkpoint loads
+/// continues it, taking the network, env and PPO config from `out/run.json` (only
+/// `ppo.total_timesteps` may grow, from `opts`), restarting the env episodes with new
+/// seeds, and repairing and cutting `metrics.csv` back to the checkpoint's step
+/// ([`metrics::repair`]); anything else is refused.
 ///
 /// # Errors
-/// I/O, config, simulator and candle errors.
+/// [`PolicyError::NoCheckpointToResume`] for a run with progress but no readable `latest`;
+/// [`PolicyError::CorruptMetrics`] for a `metrics.csv` corrupt before its last line; I/O,
+/// config, simulator and candle errors.
 pub fn run<E, F>(
     mut opts: RunOptions,
     out: &Path,
@@ -126,14 +153,46 @@ where
     F: Fn(&EnvConfig) -> Result<E>,
 {
     let t0 = Instant::now();
-    let (latest, best) = run_dirs(out);
     let run_json = out.join("run.json");
+    let metrics_csv = out.join("metrics.csv");
     std::fs::create_dir_all(out).map_err(|e| PolicyError::io(out, e))?;
-    let resuming = resume && latest.join(checkpoint::STATE_FILE).exists();
-    if resuming {
-        let text = std::fs::read_to_string(&run_json).map_err(|e| PolicyError::io(&run_json, e))?;
-        let saved: RunOptions =
-            serde_json::from_str(&text).map_err(|e| PolicyError::format(&run_json, e))?;
+    // What the directory holds already.
+    let mut found = Vec::new();
+    let rows = metrics::count_rows(&metrics_csv)?;
+    if rows > 0 {
+        found.push(alloc::format!("{} with {rows} rows", metrics_csv.display()));
+    }
+    found.extend(checkpoint::describe_checkpoints(out));
+    if !resume && (!found.is_empty() || metrics_csv.exists()) {
+        return Err(PolicyError::Config(alloc::format!(
+            "{} already holds a run: pass --resume to continue it, or choose another --out",
+            out.display()
+        )));
+    }
+    let refuse = |reason: String| PolicyError::NoCheckpointToResume {
+        dir: out.to_path_buf(),
+        found: found.clone(),
+        reason,
+    };
+    let latest = if resume && !found.is_empty() {
+        match checkpoint::slot_dir(out, Slot::Latest) {
+            Ok(Some(dir)) => Some(dir),
+            Ok(None) => {
+                return Err(refuse(alloc::format!(
+                    "no {} and no latest/ directory",
+                    Slot::Latest.pointer(out).display()
+                )))
+            }
+            Err(e) => return Err(refuse(e.to_string())),
+        }
+    } else {
+        None
+    };
+    if latest.is_some() {
+        let text = std::fs::read_to_string(&run_json)
+            .map_err(|e| refuse(alloc::format!("{}: {e}", run_json.display())))?;
+        let saved: RunOptions = serde_json::from_str(&text)
+            .map_err(|e| refuse(alloc::format!("{}: {e}", run_json.display())))?;
         let total = opts.ppo.total_timesteps.max(saved.ppo.total_timesteps);
         opts = RunOptions {
             ppo: PpoConfig {
@@ -142,11 +201,9 @@ where
             },
             ..saved
         };
-    } else if !resume && (latest.exists() || out.join("metrics.csv").exists()) {
-        return Err(PolicyError::Config(alloc::format!(
-            "{} already holds a run: pass --resume to continue it, or choose another --out",
-            out.display()
-        )));
+    } else if resume && metrics_csv.exists() {
+        // No rows: a header (or a torn one) from a run killed before its first iteration.
+        std::fs::remove_file(&metrics_csv).map_err(|e| PolicyError::io(&metrics_csv, e))?;
     }
     write_json(&run_json, &opts)?;
 
@@ -155,11 +212,38 @@ where
     let mut best_eval = None;
     let mut elapsed_before = 0.0;
     let mut restarts = 0;
-    if resuming {
-        let state = checkpoint::load_training(&latest, &mut ppo)?;
+    let mut notes = Vec::new();
+    if let Some(dir) = &latest {
+        let state = checkpoint::load_training(dir, &mut ppo)
+            .map_err(|e| refuse(alloc::format!("{}: {e}", dir.display())))?;
         best_eval = state.best_eval;
         elapsed_before = state.elapsed_s;
         restarts = state.iteration.max(1);
+        notes.push(alloc::format!(
+            "resumed from {} at step {}",
+            dir.display(),
+            state.global_step
+        ));
+        // What `best` holds on disk is the truth about the best so far: a kill between
+        // the two saves of one iteration can leave it ahead of latest's record.
+        if let Ok(Some(b)) = checkpoint::slot_dir(out, Slot::Best) {
+            if let Ok(bs) = checkpoint::read_train_state(&b) {
+                if bs.best_eval != best_eval {
+                    notes.push(alloc::format!(
+                        "best holds {:?} (selection success, step), latest recorded {:?}: \
+                         keeping best's",
+                        bs.best_eval,
+                        best_eval
+                    ));
+                    best_eval = bs.best_eval;
+                }
+            }
+        }
+        notes.extend(metrics::repair(&metrics_csv, Some(state.global_step))?);
+    } else {
+        // A fresh run commits its step-0 state before it logs anything: from its first
+        // row on, the directory always holds a checkpoint to resume from.
+        checkpoint::save_slot(out, Slot::Latest, &ppo, &opts.env, None, 0.0)?;
     }
     let mut pool = EnvPool::new(
         (0..opts.ppo.num_envs)
@@ -171,7 +255,7 @@ where
         .map(|_| make_env(&opts.env))
         .collect::<Result<Vec<_>>>()?;
     ppo.start(&mut pool)?;
-    let mut log = MetricsLog::open(&out.join("metrics.csv"))?;
+    let mut log = MetricsLog::open(&metrics_csv)?;
     let curve = out.join("learning_curve.png");
     let title = alloc::format!(
         "{} on {:?} ({} cubes, {} plates, {:?} target), seed {}",
@@ -194,26 +278,37 @@ where
         let rows = dedup_resumed(&read_metrics(log.path())?);
         plot_learning_curve(&rows, &curve, &title)
     };
+    let mut it_first = true;
     while !ppo.done() {
         let mut metrics = ppo.iterate(&mut pool)?;
         let last = ppo.done();
         let it = ppo.iteration;
         if last || (eval_every_iters > 0 && it % eval_every_iters == 0) {
-            let r = evaluate(&ppo.agent, &mut eval_envs, opts.eval_episodes, 0)?;
+            let r = evaluate_set(
+                &ppo.agent,
+                &mut eval_envs,
+                opts.eval_episodes,
+                SeedSet::Selection,
+                0,
+            )?;
             metrics.insert("eval/success_rate".to_string(), r.success_rate);
             metrics.insert("eval/mean_return".to_string(), r.mean_return);
             metrics.insert("eval/mean_length".to_string(), r.mean_length);
             metrics.insert("eval/episodes".to_string(), r.episodes as f64);
             if best_eval.is_none_or(|(b, _)| r.success_rate > b) {
                 best_eval = Some((r.success_rate, ppo.global_step));
-                checkpoint::save_training(&best, &ppo, &opts.env, best_eval, elapsed(&t0))?;
+                log.sync()?;
+                checkpoint::save_slot(out, Slot::Best, &ppo, &opts.env, best_eval, elapsed(&t0))?;
             }
             last_eval = Some(r);
         }
         metrics.insert("charts/elapsed_s".to_string(), elapsed(&t0));
         log.append(&metrics)?;
         if last || it % opts.checkpoint_every.max(1) == 0 {
-            checkpoint::save_training(&latest, &ppo, &opts.env, best_eval, elapsed(&t0))?;
+            // The rows up to this step are durable before the checkpoint that resumes
+            // after them (resume cuts back rows past the checkpoint, never misses one).
+            log.sync()?;
+            checkpoint::save_slot(out, Slot::Latest, &ppo, &opts.env, best_eval, elapsed(&t0))?;
         }
         if last || it % opts.plot_every.max(1) == 0 {
             redraw(&log)?;
@@ -224,7 +319,9 @@ where
             total_steps: ppo.derived().num_iterations * batch,
             last_eval,
             best_eval,
+            notes: if it_first { &notes } else { &[] },
         });
+        it_first = false;
     }
     let summary = RunSummary {
         global_step: ppo.global_step,
@@ -232,6 +329,7 @@ where
         final_eval: last_eval,
         best_eval,
         out: out.to_path_buf(),
+        notes,
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)
