@@ -6,7 +6,8 @@ use std::path::Path;
 
 use candle_core::Device;
 use docir_policy::actor_critic::PolicyConfig;
-use docir_policy::checkpoint::load_policy;
+use docir_policy::checkpoint::{load_policy, slot_dir, Slot};
+use docir_policy::eval::{evaluate_set, SeedSet};
 use docir_policy::obs::{Method, ObsBatch, ObsEncoder, ObsSpec};
 use docir_policy::ppo::PpoConfig;
 use docir_policy::train::{run, RunOptions};
@@ -20,11 +21,25 @@ use super::{
     GridSpec, Job, RunKey, RunLock, RunResult,
 };
 
-/// Seeds of the episodes a run is *reported* on: disjoint from the training episodes and from
-/// the selection episodes that choose its best checkpoint.
-pub const TEST_SEED_OFFSET: u64 = 7_000_000;
 /// Seeds of the Pick episodes a Place bank is collected from.
 pub const BANK_SEED_BASE: u64 = 9_000_000_000;
+
+/// The checkpoint a run keeps as best (chosen on the selection episodes), or its latest when
+/// no evaluation ran.
+///
+/// # Errors
+/// A run directory with neither.
+pub fn best_checkpoint(run: &Path) -> Result<std::path::PathBuf, PolicyError> {
+    for slot in [Slot::Best, Slot::Latest] {
+        if let Some(d) = slot_dir(run, slot)? {
+            return Ok(d);
+        }
+    }
+    Err(PolicyError::Config(format!(
+        "{} has no checkpoint",
+        run.display()
+    )))
+}
 
 /// What running a job did.
 #[derive(Debug, Clone, PartialEq)]
@@ -161,19 +176,15 @@ fn train(
     )
     .map_err(|e| job_err(job, e))?;
     let (selection_success, best_step) = summary.best_eval.unwrap_or((f64::NAN, 0));
-    let best = if dir.join("best").exists() {
-        dir.join("best")
-    } else {
-        dir.join("latest")
-    };
+    let best = best_checkpoint(&dir).map_err(|e| job_err(job, e))?;
     let (agent, cfg) = load_policy(&best, device).map_err(|e| job_err(job, e))?;
     let n = spec.eval.test_episodes;
     let mut envs = (0..n.clamp(1, 25))
         .map(|_| SimEnv::new(cfg.env.clone()))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| job_err(job, e))?;
-    let r = docir_policy::eval::evaluate(&agent, &mut envs, n, TEST_SEED_OFFSET)
-        .map_err(|e| job_err(job, e))?;
+    // Reported on the test episodes, never on the selection episodes that chose `best`.
+    let r = evaluate_set(&agent, &mut envs, n, SeedSet::Test, 0).map_err(|e| job_err(job, e))?;
     let result = RunResult {
         task: task_name(k.task).into(),
         target: target_name(k.target).into(),
@@ -226,12 +237,7 @@ fn bank(
     let Some((score, k)) = best else {
         return Err(job_err(job, "no Pick DOCIR run in this cell"));
     };
-    let dir = spec.run_dir(&k);
-    let ckpt = if dir.join("best").exists() {
-        dir.join("best")
-    } else {
-        dir.join("latest")
-    };
+    let ckpt = best_checkpoint(&spec.run_dir(&k)).map_err(|e| job_err(job, e))?;
     log(&format!("{job}: from {k} (selection success {score:.2})"));
     let (agent, cfg) = load_policy(&ckpt, device).map_err(|e| job_err(job, e))?;
     let obs_spec = agent.config().obs.clone();
