@@ -520,6 +520,7 @@ impl SimEnv {
             &self.state.objects,
             self.state.grasp.as_ref(),
             [tcp.x, tcp.y, tcp.z],
+            false,
         );
         e.success.then(|| self.state.clone())
     }
@@ -573,7 +574,15 @@ impl SimEnv {
         let n = self.cfg.cubes + self.cfg.plates;
         let objs = &self.state.objects;
         let others: Vec<usize> = (0..n).filter(|&i| i != held).collect();
-        let free = |i: usize| !objs.iter().any(|o| o.support == Support::Object(i));
+        // A target the held cube already hangs over would be solved by opening at once (7 % of
+        // the expert's varying-target starts were): such a start is not a Place task.
+        let tol = 2.0 * self.cfg.task_params.place_xy_tolerance;
+        let h = objs[held].pos;
+        let clear = |i: usize| {
+            let p = objs[i].pos;
+            ((p[0] - h[0]).powi(2) + (p[1] - h[1]).powi(2)).sqrt() > tol
+        };
+        let free = |i: usize| !objs.iter().any(|o| o.support == Support::Object(i)) && clear(i);
         let target = match self.cfg.target {
             TargetMode::Fixed => {
                 let t = others[self.cfg.fixed_target.min(others.len() - 1)];
@@ -910,7 +919,14 @@ impl SimEnv {
         st.steps += 1;
         let t = tcp_new.translation.vector;
         let tcp = [t.x, t.y, t.z];
-        let eval = task::evaluate(&self.cfg, &st.targets, &st.objects, st.grasp.as_ref(), tcp);
+        let eval = task::evaluate(
+            &self.cfg,
+            &st.targets,
+            &st.objects,
+            st.grasp.as_ref(),
+            tcp,
+            a.gripper <= 0.0,
+        );
         let terminated =
             eval.success || (eval.displaced && self.cfg.task_params.terminate_on_displacement);
         let truncated = !terminated && st.steps >= self.cfg.episode_steps();

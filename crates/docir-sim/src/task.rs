@@ -13,9 +13,10 @@
 //! **Reward** (dense, in `[0, 1]`, ManiSkill style, 1 on success, 0 on displacement failure):
 //! Pick: `(reach + grasped + grasped·lift) / 3 − 0.25·min(1, d_max / tol)` with
 //! `reach = 1 − tanh(5‖tcp − cube‖)` and `lift = 1 − tanh(5‖cube − goal‖)`,
-//! `goal = start + (0, 0, lift_height + 0.01)`. Place: `(held_or_placed + approach + placed) / 3`
-//! minus the same penalty, with `approach = 1 − tanh(5‖cube − goal‖)`, `goal` the cube centre
-//! resting on the target, and `placed` = released onto the target.
+//! `goal = start + (0, 0, lift_height + 0.01)`. Place: `(held_or_placed + approach + release) / 3`
+//! minus the same penalty, with `approach = 1 − tanh(5‖cube − target‖_xy)` (released above
+//! the target, a cube lands on it), and `release` = 1 once released onto the target, ½ while
+//! the cube is held above it within the placing tolerance and the release is commanded.
 
 use serde::{Deserialize, Serialize};
 
@@ -79,13 +80,15 @@ pub fn goal(cfg: &EnvConfig, t: &TaskTargets, objects: &[Object]) -> [f64; 3] {
     }
 }
 
-/// Evaluates reward, success and displacement.
+/// Evaluates reward, success and displacement. `releasing`: the gripper is commanded open
+/// this step (Place rewards commanding the release where it pays).
 pub fn evaluate(
     cfg: &EnvConfig,
     t: &TaskTargets,
     objects: &[Object],
     grasp: Option<&Grasp>,
     tcp: [f64; 3],
+    releasing: bool,
 ) -> TaskEval {
     let tp = &cfg.task_params;
     let m = t.manipulated();
@@ -115,8 +118,20 @@ pub fn evaluate(
             let tg = &objects[t.target];
             let dxy = ((obj.pos[0] - tg.pos[0]).powi(2) + (obj.pos[1] - tg.pos[1]).powi(2)).sqrt();
             let placed = on_target && dxy <= tp.place_xy_tolerance;
-            let raw =
-                (f64::from(u8::from(held || placed)) + tanh(d) + f64::from(u8::from(placed))) / 3.0;
+            // A cube released anywhere above the target within the tolerance lands on it, so
+            // the approach is horizontal and, held there, commanding the release already earns
+            // half the `placed` term: without it, holding (2/3 a step) competes with a success
+            // reached only through a release, releases elsewhere lose the `held` term, and the
+            // release is never explored where it pays.
+            let over_goal = held && dxy <= tp.place_xy_tolerance && obj.pos[2] > g[2] - 0.005;
+            let release = if placed {
+                1.0
+            } else if over_goal && releasing {
+                0.5
+            } else {
+                0.0
+            };
+            let raw = (f64::from(u8::from(held || placed)) + tanh(dxy) + release) / 3.0;
             (raw, placed, d)
         }
     };

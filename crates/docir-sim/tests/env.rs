@@ -338,3 +338,82 @@ fn fixed_target_is_the_same_object_every_episode() {
         (0..30).map(|s| env.reset(s).unwrap().target).collect();
     assert!(targets.len() >= 3, "{targets:?}");
 }
+
+#[test]
+fn no_place_start_is_solved_by_opening_at_once() {
+    // 14 of 200 varying-target starts were, before starts over the target were excluded.
+    for target in [TargetMode::Varying, TargetMode::Fixed] {
+        let cfg = EnvConfig {
+            task: TaskKind::Place,
+            target,
+            render: false,
+            ..EnvConfig::default()
+        };
+        let mut env = SimEnv::new(cfg).unwrap();
+        for seed in 0..200u64 {
+            env.reset(seed).unwrap();
+            let mut solved = false;
+            for _ in 0..6 {
+                let s = env
+                    .step(&Action {
+                        delta: [0.0; 3],
+                        gripper: -1.0,
+                    })
+                    .unwrap();
+                solved |= s.info.success;
+                if s.terminated || s.truncated {
+                    break;
+                }
+            }
+            assert!(!solved, "{target:?} seed {seed}: solved by opening at once");
+        }
+    }
+}
+
+#[test]
+fn place_rewards_commanding_the_release_over_the_target_only() {
+    let cfg = EnvConfig {
+        task: TaskKind::Place,
+        render: false,
+        ..EnvConfig::default()
+    };
+    let mut env = SimEnv::new(cfg).unwrap();
+    env.reset(3).unwrap();
+    // Far from the target, holding: the release is not rewarded (it drops the cube).
+    let hold = env
+        .step(&Action {
+            delta: [0.0; 3],
+            gripper: 1.0,
+        })
+        .unwrap();
+    let mut expert = Expert::new();
+    // Carry the cube over the target with the expert, then compare holding and releasing.
+    let mut best_over: Option<f32> = None;
+    for _ in 0..100 {
+        let mut a = expert.act(&env);
+        if a.gripper <= 0.0 {
+            // The expert is about to release: that step is over the target.
+            a.delta = [0.0; 3];
+            let before = env.state().clone();
+            let released = env.step(&a).unwrap();
+            env.load_state(before);
+            let held = env
+                .step(&Action {
+                    delta: [0.0; 3],
+                    gripper: 1.0,
+                })
+                .unwrap();
+            assert!(
+                released.reward > held.reward,
+                "release {} vs hold {}",
+                released.reward,
+                held.reward
+            );
+            best_over = Some(released.reward);
+            break;
+        }
+        env.step(&a).unwrap();
+    }
+    assert!(best_over.is_some(), "the expert never released");
+    assert!(hold.reward < 0.7, "{}", hold.reward);
+}
