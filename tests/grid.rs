@@ -6,6 +6,9 @@
 //!
 //! Uses the `grid` example binary, which the README's test command builds.
 
+mod common;
+
+use common::{example, repo};
 use core::time::Duration;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -13,24 +16,8 @@ use std::time::Instant;
 
 use docir::grid::{read_result, GridSpec, Job, Stage};
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn grid_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe
-        .parent()
-        .and_then(Path::parent)
-        .unwrap()
-        .join("examples/grid");
-    assert!(
-        bin.exists(),
-        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
-         README's test command does)",
-        bin.display()
-    );
-    bin
+    example("grid")
 }
 
 #[test]
@@ -67,6 +54,25 @@ fn run_pool(spec: &Path) -> std::process::Output {
         .unwrap()
 }
 
+/// Starts a one-worker pool and SIGKILLs it as soon as `file` exists (a run has progress).
+fn kill_pool_once(spec_path: &Path, file: &Path) {
+    let mut pool = Command::new(grid_bin())
+        .args(["run", "--workers", "1", "--spec"])
+        .arg(spec_path)
+        .current_dir(repo())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let end = Instant::now() + Duration::from_secs(300);
+    while !file.exists() {
+        assert!(Instant::now() < end, "{} never appeared", file.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    pool.kill().unwrap();
+    pool.wait().unwrap();
+}
+
 #[test]
 fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken() {
     let dir = std::env::temp_dir().join(format!("docir-grid-pool-{}", std::process::id()));
@@ -76,23 +82,9 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     let jobs = spec.jobs();
 
     // Start, and SIGKILL the pool once the Pick run has written progress.
-    let mut pool = Command::new(grid_bin())
-        .args(["run", "--workers", "1", "--spec"])
-        .arg(&spec_path)
-        .current_dir(repo())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     let Job::Train(pick) = jobs[0] else { panic!() };
     let pick_dir = spec.run_dir(&pick);
-    let end = Instant::now() + Duration::from_secs(300);
-    while !pick_dir.join("metrics.csv").exists() {
-        assert!(Instant::now() < end, "the Pick run never started");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    pool.kill().unwrap();
-    pool.wait().unwrap();
+    kill_pool_once(&spec_path, &pick_dir.join("metrics.csv"));
 
     // Started again, it finishes everything (an orphaned child is waited for, not raced).
     let out = run_pool(&spec_path);
@@ -123,20 +115,7 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     let place_dir = spec.run_dir(&place_key);
     let pick_bytes = std::fs::read(pick_dir.join("result.json")).unwrap();
     std::fs::remove_dir_all(&place_dir).unwrap();
-    let mut pool = Command::new(grid_bin())
-        .args(["run", "--workers", "1", "--spec"])
-        .arg(&spec_path)
-        .current_dir(repo())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    while !place_dir.join("metrics.csv").exists() {
-        assert!(Instant::now() < end, "the Place run never started");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    pool.kill().unwrap();
-    pool.wait().unwrap();
+    kill_pool_once(&spec_path, &place_dir.join("metrics.csv"));
     let out = run_pool(&spec_path);
     assert!(
         out.status.success(),

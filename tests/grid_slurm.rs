@@ -8,28 +8,15 @@
 //! starts them; `.ci/run` does), root, and the `grid` example binary, which the README's test
 //! command builds. Without slurmctld this test fails, it does not skip.
 
+mod common;
+
+use common::{example, repo};
 use std::ffi::OsStr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Output};
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn grid_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe
-        .parent()
-        .and_then(Path::parent)
-        .unwrap()
-        .join("examples/grid");
-    assert!(
-        bin.exists(),
-        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
-         README's test command does)",
-        bin.display()
-    );
-    bin
+    example("grid")
 }
 
 /// Whether `name` is an executable on PATH or in the sbin folders (a user's PATH may lack

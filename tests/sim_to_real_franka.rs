@@ -18,30 +18,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
-use common::{repo, Sim};
+use common::{example, repo, Sim};
 use docir::robot::robotiq_peer::{RegisterModel, RobotiqPeer};
 use docir::robot::sim::{SimRobot, SimRobotConfig};
 use docir::robot::LimitStrategy;
 use docir::sim::{Env as _, EnvConfig, SimEnv, TargetMode, TaskKind};
 
 const POLICY: &str = "checkpoints/docir-pick-varying-3c2p";
-
-fn example(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let bin = exe
-        .parent()
-        .and_then(Path::parent)
-        .unwrap()
-        .join("examples")
-        .join(name);
-    assert!(
-        bin.exists(),
-        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
-         README's test command does)",
-        bin.display()
-    );
-    bin
-}
 
 fn binary() -> PathBuf {
     example("sim_to_real")

@@ -13,7 +13,7 @@ use docir_policy::ppo::PpoConfig;
 use docir_policy::train::{run, RunOptions};
 use docir_policy::PolicyError;
 use docir_sim::config::{EnvConfig, TaskKind};
-use docir_sim::env::{Env as _, SimEnv};
+use docir_sim::env::{Action, Env as _, Observation, SimEnv};
 use docir_sim::StateBank;
 
 use super::{
@@ -242,7 +242,29 @@ fn bank(
     let (agent, cfg) = load_policy(&ckpt, device).map_err(|e| job_err(job, e))?;
     let obs_spec = agent.config().obs.clone();
     let mut encoder = ObsEncoder::new(obs_spec.clone()).map_err(|e| job_err(job, e))?;
-    let mut env = SimEnv::new(cfg.env.clone()).map_err(|e| job_err(job, e))?;
+    let env = SimEnv::new(cfg.env.clone()).map_err(|e| job_err(job, e))?;
+    let (bank, tried) = collect_bank(spec, job, c, env, &mut |_, obs| {
+        let mut batch = ObsBatch::zeros(&obs_spec, 1);
+        encoder.write(0, obs, &mut batch, 0)?;
+        let tensors = batch.to_tensors(&obs_spec, agent.device())?;
+        agent
+            .act_deterministic(&tensors)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| PolicyError::Config("the policy returned no action".into()))
+    })?;
+    save_bank(job, &bank, tried, &path, &format!("{k}'s best policy"), log)
+}
+
+/// Runs Pick episodes with `act` until the bank is full or `max_episodes` were tried; the
+/// state at each success goes in. Returns the bank and the episodes tried.
+fn collect_bank(
+    spec: &GridSpec,
+    job: &Job,
+    c: &Cell,
+    mut env: SimEnv,
+    act: &mut dyn FnMut(&SimEnv, &Observation) -> Result<Action, PolicyError>,
+) -> Result<(StateBank, usize), GridError> {
     let mut bank = StateBank::new(c.cubes, c.plates);
     let mut tried = 0usize;
     while bank.states.len() < spec.bank.states && tried < spec.bank.max_episodes {
@@ -251,19 +273,7 @@ fn bank(
             .map_err(|e| job_err(job, e))?;
         tried += 1;
         loop {
-            let mut batch = ObsBatch::zeros(&obs_spec, 1);
-            encoder
-                .write(0, &obs, &mut batch, 0)
-                .map_err(|e| job_err(job, e))?;
-            let tensors = batch
-                .to_tensors(&obs_spec, agent.device())
-                .map_err(|e| job_err(job, e))?;
-            let action = agent
-                .act_deterministic(&tensors)
-                .map_err(|e| job_err(job, e))?
-                .into_iter()
-                .next()
-                .ok_or_else(|| job_err(job, "the policy returned no action"))?;
+            let action = act(&env, &obs).map_err(|e| job_err(job, e))?;
             let step = env.step(&action).map_err(|e| job_err(job, e))?;
             if step.info.success {
                 bank.push(env.state().clone())
@@ -276,7 +286,7 @@ fn bank(
             obs = step.obs;
         }
     }
-    save_bank(job, &bank, tried, &path, &format!("{k}'s best policy"), log)
+    Ok((bank, tried))
 }
 
 /// The bank from the scripted expert (smoke grids).
@@ -295,27 +305,14 @@ fn expert_bank(
         render: false,
         ..EnvConfig::default()
     };
-    let mut env = SimEnv::new(cfg).map_err(|e| job_err(job, e))?;
-    let mut bank = StateBank::new(c.cubes, c.plates);
-    let mut tried = 0usize;
-    while bank.states.len() < spec.bank.states && tried < spec.bank.max_episodes {
-        env.reset(BANK_SEED_BASE + tried as u64)
-            .map_err(|e| job_err(job, e))?;
-        tried += 1;
-        let mut expert = docir_sim::Expert::new();
-        loop {
-            let a = expert.act(&env);
-            let step = env.step(&a).map_err(|e| job_err(job, e))?;
-            if step.info.success {
-                bank.push(env.state().clone())
-                    .map_err(|e| job_err(job, e))?;
-                break;
-            }
-            if step.terminated || step.truncated {
-                break;
-            }
+    let env = SimEnv::new(cfg).map_err(|e| job_err(job, e))?;
+    let mut expert = docir_sim::Expert::new();
+    let (bank, tried) = collect_bank(spec, job, c, env, &mut |env, _| {
+        if env.state().steps == 0 {
+            expert = docir_sim::Expert::new();
         }
-    }
+        Ok(expert.act(env))
+    })?;
     save_bank(job, &bank, tried, path, "the scripted expert", log)
 }
 

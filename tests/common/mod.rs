@@ -1,5 +1,6 @@
-//! The peers the integration tests run against: franka-sim (an FR3 FCI server on MuJoCo)
-//! on its own loopback address, started from `.venv-peers` (`bash scripts/test-peers.sh`).
+//! What the integration tests share: the example binaries, and the peers they run against:
+//! franka-sim (an FR3 FCI server on MuJoCo) on its own loopback address, started from
+//! `.venv-peers` (`bash scripts/test-peers.sh`).
 #![allow(dead_code)]
 
 use core::sync::atomic::{AtomicU32, Ordering};
@@ -10,6 +11,25 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{mpsc, Arc, Mutex};
 use std::thread;
 use std::time::Instant;
+
+/// An example binary of this package (`target/<profile>/examples/<name>`), which the
+/// README's test command builds; a clear failure when it is not there.
+pub fn example(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .unwrap()
+        .join("examples")
+        .join(name);
+    assert!(
+        bin.exists(),
+        "{} is missing: build it with `cargo build --features ci-features --examples` (the \
+         README's test command does)",
+        bin.display()
+    );
+    bin
+}
 
 /// The repository root.
 pub fn repo() -> PathBuf {
