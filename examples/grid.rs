@@ -75,9 +75,9 @@ enum Cmd {
         /// The grid spec (TOML).
         #[arg(long)]
         spec: PathBuf,
-        /// Output folder.
-        #[arg(long, default_value = "docs/results")]
-        out: PathBuf,
+        /// Output folder (default: the spec's `results`).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -92,7 +92,7 @@ fn main() -> Result<()> {
         } => job(&spec, &stage, index, &device),
         Cmd::Slurm { spec, dir, submit } => slurm(&spec, dir, submit),
         Cmd::Status { spec } => status(&spec),
-        Cmd::Collect { spec, out } => collect(&spec, &out),
+        Cmd::Collect { spec, out } => collect(&spec, out),
     }
 }
 
@@ -230,19 +230,23 @@ fn status(spec_path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn collect(spec_path: &Path, out: &Path) -> Result<()> {
+fn collect(spec_path: &Path, out: Option<PathBuf>) -> Result<()> {
     let spec = GridSpec::load(spec_path)?;
-    std::fs::create_dir_all(out)?;
+    let out = out.unwrap_or_else(|| spec.results.clone());
+    std::fs::create_dir_all(&out)?;
     let (csv, rows) = results_csv(&spec);
     let csv_path = out.join(format!("{}.csv", spec.name));
     std::fs::write(&csv_path, csv)?;
     let md_path = out.join(format!("{}.md", spec.name));
     std::fs::write(&md_path, results_markdown(&spec))?;
+    let (archived, banks) = docir::grid::archive(&spec)?;
     println!(
-        "{rows} finished runs of {} → {}, {}",
+        "{rows} finished runs of {} → {}, {}; {archived} results and {banks} banks archived in {} \
+         (commit them: a fresh checkout's `grid run` restores them)",
         spec.runs().len(),
         csv_path.display(),
-        md_path.display()
+        md_path.display(),
+        docir::grid::archive_dir(&spec).display()
     );
     println!(
         "{{\"rows\": {rows}, \"runs\": {}, \"csv\": {:?}}}",

@@ -35,9 +35,18 @@ fn the_committed_specs_are_the_papers_grid_and_a_smoke_grid() {
 fn smoke_in(dir: &Path) -> PathBuf {
     let text = std::fs::read_to_string(repo().join("grids/smoke.toml")).unwrap();
     let out = dir.join("runs");
-    let text = text.replace(
-        "out = \"runs/grid/smoke\"",
-        &format!("out = {:?}", out.display().to_string()),
+    let text = text
+        .replace(
+            "out = \"runs/grid/smoke\"",
+            &format!("out = {:?}", out.display().to_string()),
+        )
+        .replace(
+            "results = \"runs/grid/smoke-results\"",
+            &format!("results = {:?}", dir.join("archive").display().to_string()),
+        );
+    assert!(
+        text.contains("archive"),
+        "grids/smoke.toml has no `results` line"
     );
     let path = dir.join("smoke.toml");
     std::fs::create_dir_all(dir).unwrap();
@@ -182,6 +191,24 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     );
     let md = std::fs::read_to_string(table.join("smoke.md")).unwrap();
     assert!(md.contains("[0.95]") && md.contains("[0.81]"), "{md}");
+
+    // A fresh checkout: no run directories, only the committed archive. The pool restores
+    // the results and the bank and trains nothing.
+    std::fs::remove_dir_all(dir.join("runs")).unwrap();
+    let out = run_pool(&spec_path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(read_result(&pick_dir).unwrap(), pick_result);
+    assert!(
+        !pick_dir.join("metrics.csv").exists(),
+        "a restored run was trained again"
+    );
+    for j in &jobs {
+        assert!(spec.is_done(j), "{j} not restored");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -181,6 +181,10 @@ pub struct GridSpec {
     /// PPO settings other than the defaults.
     #[serde(default)]
     pub ppo: PpoOverrides,
+    /// Where `grid collect` writes the tables and archives finished results and banks (in git),
+    /// from where a fresh checkout's `grid run` restores them instead of rerunning.
+    #[serde(default = "default_results")]
+    pub results: PathBuf,
     /// Slurm settings.
     #[serde(default)]
     pub slurm: SlurmSpec,
@@ -188,6 +192,10 @@ pub struct GridSpec {
 
 fn default_size() -> usize {
     64
+}
+
+fn default_results() -> PathBuf {
+    PathBuf::from("docs/results")
 }
 
 /// One training run of the grid.
@@ -859,6 +867,89 @@ pub fn results_csv(spec: &GridSpec) -> (String, usize) {
         }
     }
     (out, n)
+}
+
+/// The archive of finished work beside the tables: `<results>/<name>/runs/<run>.json` and
+/// `<results>/<name>/banks/<bank>.json`.
+pub fn archive_dir(spec: &GridSpec) -> PathBuf {
+    spec.results.join(&spec.name)
+}
+
+fn archived_result(spec: &GridSpec, k: &RunKey) -> PathBuf {
+    archive_dir(spec)
+        .join("runs")
+        .join(format!("{}.json", k.rel_dir().display()))
+}
+
+fn archived_bank(spec: &GridSpec, c: &Cell) -> PathBuf {
+    archive_dir(spec)
+        .join("banks")
+        .join(spec.bank_path(c).file_name().unwrap_or_default())
+}
+
+/// Copies every finished run's result and every bank into the archive (atomically, file by
+/// file). Returns how many results and banks it holds now.
+///
+/// # Errors
+/// [`GridError::Io`].
+pub fn archive(spec: &GridSpec) -> Result<(usize, usize), GridError> {
+    let mut runs = 0;
+    for k in spec.runs() {
+        if let RunState::Done(r) = run_state(spec, &k) {
+            let text = serde_json::to_string_pretty(&*r).map_err(|e| io_err(&spec.out, e))?;
+            write_atomic(&archived_result(spec, &k), text.as_bytes())?;
+            runs += 1;
+        }
+    }
+    let mut banks = 0;
+    for j in spec.stage_jobs(Stage::Bank) {
+        if let Job::Bank(c) = j {
+            if spec.is_done(&j) {
+                let bytes =
+                    fs::read(spec.bank_path(&c)).map_err(|e| io_err(&spec.bank_path(&c), e))?;
+                write_atomic(&archived_bank(spec, &c), &bytes)?;
+                banks += 1;
+            }
+        }
+    }
+    Ok((runs, banks))
+}
+
+/// Puts archived results and banks back into run directories that lack them (a fresh
+/// checkout), so finished work is not run again. Never overwrites a valid result; an
+/// archived file that does not belong to its run is ignored. Returns how many it restored.
+///
+/// # Errors
+/// [`GridError::Io`] when a restored file cannot be written.
+pub fn restore(spec: &GridSpec) -> Result<usize, GridError> {
+    let mut n = 0;
+    for k in spec.runs() {
+        let dir = spec.run_dir(&k);
+        if read_result(&dir).is_ok_and(|r| r.matches(&k)) {
+            continue;
+        }
+        let Ok(text) = fs::read_to_string(archived_result(spec, &k)) else {
+            continue;
+        };
+        match serde_json::from_str::<RunResult>(&text) {
+            Ok(r) if r.matches(&k) => {
+                write_result(&dir, &r)?;
+                n += 1;
+            }
+            _ => {}
+        }
+    }
+    for j in spec.stage_jobs(Stage::Bank) {
+        if let Job::Bank(c) = j {
+            let from = archived_bank(spec, &c);
+            if !spec.is_done(&j) && docir_sim::StateBank::load(&from).is_ok() {
+                let bytes = fs::read(&from).map_err(|e| io_err(&from, e))?;
+                write_atomic(&spec.bank_path(&c), &bytes)?;
+                n += 1;
+            }
+        }
+    }
+    Ok(n)
 }
 
 /// Mean and (sample) standard deviation.

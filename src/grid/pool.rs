@@ -95,6 +95,7 @@ pub fn run_pool(
     workers: usize,
     progress: &mut dyn FnMut(&PoolProgress),
 ) -> Result<PoolReport, GridError> {
+    super::restore(spec)?;
     let jobs = spec.jobs();
     let mut slots: Vec<Slot> = jobs
         .iter()

@@ -58,7 +58,9 @@ finish() {
 trap finish EXIT
 
 # The smoke spec with its runs under $OUT (absolute: the array tasks run from any folder).
-sed "s#^out = \"runs/grid/smoke\"\$#out = \"$OUT\"#" grids/smoke.toml >"$SPEC"
+sed -e "s#^out = \"runs/grid/smoke\"\$#out = \"$OUT\"#" \
+  -e "s#^results = \"runs/grid/smoke-results\"\$#results = \"$TMP/results\"#" grids/smoke.toml >"$SPEC"
+grep -qxF "results = \"$TMP/results\"" "$SPEC" || fail "grids/smoke.toml has no line results = \"runs/grid/smoke-results\""
 grep -qxF "out = \"$OUT\"" "$SPEC" || fail "grids/smoke.toml has no line out = \"runs/grid/smoke\""
 
 T0=$SECONDS
