@@ -240,6 +240,8 @@ fn collect(spec_path: &Path, out: Option<PathBuf>) -> Result<()> {
     let md_path = out.join(format!("{}.md", spec.name));
     std::fs::write(&md_path, results_markdown(&spec))?;
     let (archived, banks) = docir::grid::archive(&spec)?;
+    let pngs = docir::grid::curves(&spec, &out.join(&spec.name).join("curves"))?;
+    println!("{} learning-curve figures", pngs.len());
     println!(
         "{rows} finished runs of {} → {}, {}; {archived} results and {banks} banks archived in {} \
          (commit them: a fresh checkout's `grid run` restores them)",

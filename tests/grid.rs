@@ -191,6 +191,14 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     );
     let md = std::fs::read_to_string(table.join("smoke.md")).unwrap();
     assert!(md.contains("[0.95]") && md.contains("[0.81]"), "{md}");
+    for cell in ["pick-varying-2c1p", "place-varying-2c1p"] {
+        let png = table.join("smoke/curves").join(format!("{cell}.png"));
+        assert!(
+            std::fs::metadata(&png).unwrap().len() > 1000,
+            "{}",
+            png.display()
+        );
+    }
 
     // A fresh checkout: no run directories, only the committed archive. The pool restores
     // the results and the bank and trains nothing.

@@ -952,6 +952,61 @@ pub fn restore(spec: &GridSpec) -> Result<usize, GridError> {
     Ok(n)
 }
 
+/// One learning-curve PNG per table cell that has runs with metrics (`<dir>/<cell>.png`):
+/// every seed's rolling training success and selection evaluations, one colour per method,
+/// the paper's figure layout cell by cell. Returns the files written.
+///
+/// # Errors
+/// [`GridError::Io`] when a metrics file cannot be read or a PNG written.
+pub fn curves(spec: &GridSpec, dir: &Path) -> Result<Vec<PathBuf>, GridError> {
+    let mut cells: Vec<Cell> = Vec::new();
+    for k in spec.runs() {
+        if !cells.contains(&k.cell()) {
+            cells.push(k.cell());
+        }
+    }
+    let mut written = Vec::new();
+    for c in cells {
+        let mut rows: Vec<(String, usize, Vec<docir_policy::ppo::Metrics>)> = Vec::new();
+        for k in spec.runs().into_iter().filter(|k| k.cell() == c) {
+            let path = spec.run_dir(&k).join("metrics.csv");
+            if !path.exists() {
+                continue;
+            }
+            let m = docir_policy::metrics::read_metrics(&path).map_err(|e| io_err(&path, e))?;
+            let group = spec
+                .methods
+                .iter()
+                .position(|x| parse_method(x).is_ok_and(|m| m == k.method))
+                .unwrap_or(0);
+            rows.push((format!("{} s{}", k.method.name(), k.seed), group, m));
+        }
+        if rows.is_empty() {
+            continue;
+        }
+        let runs: Vec<docir_policy::plot::CurveRun<'_>> = rows
+            .iter()
+            .map(|(label, group, m)| docir_policy::plot::CurveRun {
+                label: label.clone(),
+                rows: m,
+                group: *group,
+            })
+            .collect();
+        fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let path = dir.join(format!("{}.png", c.dir_name()));
+        let title = format!(
+            "{}, {} target, ({} cubes, {} plates)",
+            task_name(c.task),
+            target_name(c.target),
+            c.cubes,
+            c.plates
+        );
+        docir_policy::plot::plot_comparison(&runs, &path, &title).map_err(|e| io_err(&path, e))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
 /// Mean and (sample) standard deviation.
 fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len() as f64;
