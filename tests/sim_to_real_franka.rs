@@ -267,10 +267,20 @@ fn the_dry_run_starts_no_motion() {
 
 #[test]
 fn a_whole_episode_stays_in_the_envelope_and_ends_every_session_cleanly() {
+    whole_episode(None, "episode");
+}
+
+#[test]
+fn a_whole_episode_on_a_robot_whose_reported_frame_differs() {
+    // 5 cm more between the reported O_T_EE and franka-rs's model frame than franka-sim has.
+    whole_episode(Some([0.0, 0.0, 0.05]), "episode-offset");
+}
+
+fn whole_episode(reported_offset: Option<[f64; 3]>, tag: &str) {
     let _one = exclusive();
-    let sim = Sim::start(None);
+    let sim = Sim::start(reported_offset);
     let gripper = RobotiqPeer::spawn(RegisterModel::new(None)).unwrap();
-    let mut run = start(&sim, &gripper, "episode", &[]);
+    let mut run = start(&sim, &gripper, tag, &[]);
     // Enter starts the episode once the arm is home; then the operator's verdict.
     run.say("\nn\n");
     let lines_path = run.log.clone();
@@ -309,6 +319,38 @@ fn a_whole_episode_stays_in_the_envelope_and_ends_every_session_cleanly() {
     } else {
         println!("kept {}", dir.display());
     }
+}
+
+#[test]
+fn killing_the_simulator_mid_episode_ends_it_with_a_network_error() {
+    let _one = exclusive();
+    let mut sim = Sim::start(None);
+    let gripper = RobotiqPeer::spawn(RegisterModel::new(None)).unwrap();
+    let mut run = start(&sim, &gripper, "kill", &[]);
+    run.say("\n");
+    run.wait_for_steps(10, Duration::from_secs(60), &sim);
+    let killed = sim.kill_hard();
+    let dir = run.dir.clone();
+    let lines_path = run.log.clone();
+    let (status, out, err) = run.finish(Duration::from_secs(15));
+    let took = killed.elapsed();
+    assert!(status.success(), "{status:?}\n{out}\n{err}");
+    assert!(took < Duration::from_secs(5), "took {took:?} to end");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&lines_path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let end = lines.iter().find(|l| l["event"] == "episode_end").unwrap();
+    let note = end["note"].as_str().unwrap();
+    assert!(
+        note.contains("network") && note.contains(&sim.host),
+        "the episode did not end on a network error naming the robot: {note}"
+    );
+    // No command went out after the loss was noticed: the last step precedes the kill by
+    // less than the allowed state age plus one period.
+    assert_inside_envelope(&lines);
+    std::fs::remove_dir_all(dir).unwrap();
 }
 
 fn interrupt_mid_episode(sig: &str, tag: &str) {

@@ -646,16 +646,16 @@ pub enum SafeArmError<E> {
     Arm(E),
 }
 
-impl<E: fmt::Debug> fmt::Display for SafeArmError<E> {
+impl<E: fmt::Display> fmt::Display for SafeArmError<E> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             SafeArmError::Safety(e) => write!(f, "{e}"),
-            SafeArmError::Arm(e) => write!(f, "arm error: {e:?}"),
+            SafeArmError::Arm(e) => write!(f, "arm error: {e}"),
         }
     }
 }
 
-impl<E: fmt::Debug> core::error::Error for SafeArmError<E> {}
+impl<E: fmt::Debug + fmt::Display> core::error::Error for SafeArmError<E> {}
 
 impl<E: Error> Error for SafeArmError<E> {
     fn kind(&self) -> ErrorKind {

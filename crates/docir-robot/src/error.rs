@@ -59,8 +59,8 @@ impl fmt::Display for ErrorKind {
 
 impl core::error::Error for ErrorKind {}
 
-/// An error that can be classified into an [`ErrorKind`].
-pub trait Error: fmt::Debug {
+/// An error that can be classified into an [`ErrorKind`] and shown to a person (`Display`).
+pub trait Error: fmt::Debug + fmt::Display {
     /// The class of this error.
     fn kind(&self) -> ErrorKind;
 }
