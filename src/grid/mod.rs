@@ -513,7 +513,8 @@ impl GridSpec {
         Ok(())
     }
 
-    /// Every run, Pick runs first, in a stable order.
+    /// Every run, Pick runs first, then by method in the spec's order, then seed, target
+    /// and scene: the first method's first seed covers every cell before anything else.
     pub fn runs(&self) -> Vec<RunKey> {
         let mut out = Vec::new();
         for task in ["pick", "place"] {
@@ -521,12 +522,12 @@ impl GridSpec {
                 continue;
             }
             let task = parse_task(task).unwrap_or(TaskKind::Pick);
-            for target in &self.targets {
-                let target = parse_target(target).unwrap_or(TargetMode::Varying);
-                for s in &self.scenes {
-                    for m in &self.methods {
-                        let method = parse_method(m).unwrap_or(Method::Docir);
-                        for &seed in &self.seeds {
+            for m in &self.methods {
+                let method = parse_method(m).unwrap_or(Method::Docir);
+                for &seed in &self.seeds {
+                    for target in &self.targets {
+                        let target = parse_target(target).unwrap_or(TargetMode::Varying);
+                        for s in &self.scenes {
                             out.push(RunKey {
                                 task,
                                 target,
@@ -541,6 +542,19 @@ impl GridSpec {
             }
         }
         out
+    }
+
+    /// Every job in the order a local pool starts them when it can: DOCIR's Pick runs, the
+    /// banks and DOCIR's Place runs first (the table's main rows fill in), then the other
+    /// methods'.
+    pub fn jobs_by_priority(&self) -> Vec<Job> {
+        let docir = |j: &Job| match j {
+            Job::Train(k) => k.method == Method::Docir,
+            Job::Bank(_) => true,
+        };
+        let all = self.jobs();
+        let (first, rest): (Vec<Job>, Vec<Job>) = all.into_iter().partition(docir);
+        first.into_iter().chain(rest).collect()
     }
 
     /// The jobs of `stage`, in array-index order.

@@ -96,7 +96,7 @@ pub fn run_pool(
     progress: &mut dyn FnMut(&PoolProgress),
 ) -> Result<PoolReport, GridError> {
     super::restore(spec)?;
-    let jobs = spec.jobs();
+    let jobs = spec.jobs_by_priority();
     let mut slots: Vec<Slot> = jobs
         .iter()
         .map(|j| {
