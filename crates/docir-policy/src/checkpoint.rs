@@ -1279,7 +1279,11 @@ mod tests {
     fn committed_checkpoints_still_load_and_act() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../checkpoints");
         let mut loaded = 0;
-        for name in ["docir-pick-varying-2c1p", "docir-pick-varying-3c2p"] {
+        for name in [
+            "docir-pick-varying-2c1p",
+            "docir-pick-varying-3c2p",
+            "docir-place-varying-3c2p",
+        ] {
             let dir = root.join(name);
             if !dir.join(MODEL_FILE).exists() {
                 continue;
