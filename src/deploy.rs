@@ -701,22 +701,12 @@ where
     W: Camera,
 {
     fn capture(&mut self) -> Result<[View; 2], DeployError> {
-        fn grab<K: Camera>(cam: &mut K, view: &'static str) -> Result<View, DeployError> {
-            let frame = cam.capture().map_err(|e| DeployError::Camera {
-                view,
-                kind: e.kind(),
-            })?;
-            Ok(View {
-                width: frame.info.width as usize,
-                height: frame.info.height as usize,
-                rgb: frame.rgb,
-                seg: Vec::new(),
-            })
-        }
-        Ok([
-            grab(&mut self.base, "base")?,
-            grab(&mut self.wrist, "wrist")?,
-        ])
+        Ok(self.capture_frames()?.map(|frame| View {
+            width: frame.info.width as usize,
+            height: frame.info.height as usize,
+            rgb: frame.rgb,
+            seg: Vec::new(),
+        }))
     }
 
     /// Both frames, each checked to be `expected` (the policy's `(width, height)`).
