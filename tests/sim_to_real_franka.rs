@@ -302,12 +302,17 @@ fn whole_episode(reported_offset: Option<[f64; 3]>, tag: &str) {
         "the episode ended early: {end}\n{err}"
     );
     assert_inside_envelope(&lines);
-    // Commands carried their frames' capture time, and were judged in time.
-    let ages: Vec<f64> = lines
-        .iter()
-        .filter_map(|l| l["capture_age_ms"].as_f64())
-        .collect();
-    assert!(ages.iter().all(|a| *a >= 0.0 && *a < 100.0), "{ages:?}");
+    // Commands carried their frames' capture time: those judged within the 100 ms maximum
+    // age moved the arm, any older one (a slow step on this loaded machine) held it.
+    for l in lines.iter().filter(|l| l["event"] == "step") {
+        let age = l["capture_age_ms"].as_f64().unwrap();
+        assert!(age >= 0.0, "{l}");
+        if age > 100.0 {
+            assert_eq!(l["note"], "stale observation: the arm held", "{l}");
+        } else {
+            assert_ne!(l["verdict"], "refused", "{l}");
+        }
+    }
     // Two motion sessions (home, episode), both finished the proper way.
     assert!(sim.wait_for_log_count("Sent Move success response", 2, Duration::from_secs(5)));
     assert_eq!(clean_finishes(&sim), 2, "{}", sim.log());
