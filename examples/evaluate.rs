@@ -47,6 +47,10 @@ struct Args {
     /// cpu | cuda | cuda:N
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Write every episode's outcome (seed, success, length, return, steps held,
+    /// displaced, closest approach, failure) to this file, one JSON object per line.
+    #[arg(long)]
+    outcomes: Option<PathBuf>,
 }
 
 fn main() -> Result<()> {
@@ -101,7 +105,31 @@ fn main() -> Result<()> {
         r.mean_length,
         secs
     );
+    // Failure modes: a policy stuck in a reward optimum short of success shows as one
+    // dominant mode (e.g. holding the cube without lifting it).
+    let mut failures = std::collections::BTreeMap::<&str, usize>::new();
+    for e in &episodes {
+        if let Some(f) = e.failure() {
+            *failures.entry(f.name()).or_default() += 1;
+        }
+    }
+    if !failures.is_empty() {
+        let list: Vec<String> = failures.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!("failures: {}", list.join(", "));
+    }
+    if let Some(path) = &a.outcomes {
+        let mut text = String::new();
+        for e in &episodes {
+            let mut v = serde_json::to_value(e)?;
+            v["failure"] = serde_json::json!(e.failure().map(|f| f.name()));
+            text.push_str(&v.to_string());
+            text.push('\n');
+        }
+        std::fs::write(path, text)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
     let json = serde_json::json!({
+        "failures": failures,
         "checkpoint": a.checkpoint.display().to_string(),
         "resolved": resolved.display().to_string(),
         "seeds": r.seeds.name(),

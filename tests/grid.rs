@@ -141,6 +141,47 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     let out = run_pool(&spec_path);
     assert!(out.status.success());
     assert_eq!(read_result(&pick_dir).unwrap(), pick_result);
+    assert_eq!(pick_result.reward, "pick/lift-progress");
+
+    // A run trained before the Pick shaping was a setting (no `pick_shaping` in its run.json,
+    // no `reward` in its result) had the reward that plateaued: it is moved aside whole and
+    // trained again; Place's result is not touched.
+    let place_bytes = std::fs::read(place_dir.join("result.json")).unwrap();
+    let edit = |file: &Path, f: &dyn Fn(&mut serde_json::Value)| {
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(file).unwrap()).unwrap();
+        f(&mut v);
+        std::fs::write(file, v.to_string()).unwrap();
+    };
+    edit(&pick_dir.join("run.json"), &|v| {
+        v["env"]["task_params"]
+            .as_object_mut()
+            .unwrap()
+            .remove("pick_shaping")
+            .unwrap();
+    });
+    edit(&pick_dir.join("result.json"), &|v| {
+        v.as_object_mut().unwrap().remove("reward").unwrap();
+    });
+    let out = run_pool(&spec_path);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let aside = pick_dir.with_file_name("docir-s1.pick-goal-distance");
+    let old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(aside.join("result.json")).unwrap()).unwrap();
+    assert_eq!(old["env_steps"], 256);
+    assert!(old.get("reward").is_none());
+    let redone = read_result(&pick_dir).unwrap();
+    assert!(redone.matches(&pick));
+    assert_eq!(redone.reward, "pick/lift-progress");
+    assert_eq!(
+        std::fs::read(place_dir.join("result.json")).unwrap(),
+        place_bytes
+    );
+    let pick_result = redone;
 
     // A corrupt result reruns that run only; the others are not touched.
     let place_file = spec.run_dir(&place_key).join("result.json");

@@ -146,7 +146,32 @@ fn train(
         return Ok(JobOutcome::AlreadyDone);
     }
     let opts = run_options(spec, k);
-    let resume = dir.join("run.json").exists();
+    let mut resume = dir.join("run.json").exists();
+    let mut _lock = _lock;
+    if resume {
+        let trained = trained_reward(&dir.join("run.json"));
+        if trained.as_deref() != Some(k.reward()) {
+            // Trained with another reward: neither resumed nor reported, kept aside.
+            // Renamed with its lock held (the lock follows the directory), so no other
+            // process starts on it in between.
+            let aside = aside_dir(&dir, trained.as_deref().unwrap_or("unknown-reward"));
+            std::fs::rename(&dir, &aside).map_err(|e| GridError::Io {
+                path: dir.display().to_string(),
+                message: format!("moving a run trained with another reward aside: {e}"),
+            })?;
+            log(&format!(
+                "{job}: trained with reward {} (now {}): moved to {}",
+                trained.as_deref().unwrap_or("unknown"),
+                k.reward(),
+                aside.display()
+            ));
+            let Some(l) = RunLock::try_take(&dir)? else {
+                return Ok(JobOutcome::Busy);
+            };
+            _lock = l;
+            resume = false;
+        }
+    }
     log(&format!(
         "{job}: {} to {} env steps",
         if resume { "resuming" } else { "training" },
@@ -200,6 +225,7 @@ fn train(
         test_successes: r.successes,
         success: r.successes as f64 / r.episodes as f64,
         mean_length: r.mean_length,
+        reward: docir_sim::task::reward_id(&cfg.env).into(),
     };
     write_result(&dir, &result)?;
     log(&format!(
@@ -208,6 +234,40 @@ fn train(
         result.success
     ));
     Ok(JobOutcome::Finished)
+}
+
+/// The reward a run directory's `run.json` was trained with, `None` if it cannot be read.
+/// A Pick config written before the shaping was a setting has none, and was trained with
+/// what is now [`docir_sim::config::PickShaping::GoalDistance`].
+pub fn trained_reward(run_json: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(run_json).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let env = v.get("env")?;
+    let mut cfg: EnvConfig = serde_json::from_value(env.clone()).ok()?;
+    if env
+        .get("task_params")
+        .and_then(|t| t.get("pick_shaping"))
+        .is_none()
+    {
+        cfg.task_params.pick_shaping = docir_sim::config::PickShaping::GoalDistance;
+    }
+    Some(docir_sim::task::reward_id(&cfg).to_string())
+}
+
+/// `docir-s1.pick-goal-distance` beside `dir` (`-2`, `-3`, … if taken).
+fn aside_dir(dir: &Path, reward: &str) -> std::path::PathBuf {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let base = format!("{name}.{}", reward.replace('/', "-"));
+    let mut p = dir.with_file_name(&base);
+    let mut n = 2;
+    while p.exists() {
+        p = dir.with_file_name(format!("{base}-{n}"));
+        n += 1;
+    }
+    p
 }
 
 fn bank(

@@ -268,6 +268,14 @@ impl RunKey {
         }
     }
 
+    /// The reward the run trains with ([`docir_sim::task::reward_id`] of its env config).
+    pub fn reward(&self) -> &'static str {
+        docir_sim::task::reward_id(&docir_sim::config::EnvConfig {
+            task: self.task,
+            ..docir_sim::config::EnvConfig::default()
+        })
+    }
+
     /// `pick-varying-2c1p/docir-s1`, relative to the grid's `out`.
     pub fn rel_dir(&self) -> PathBuf {
         PathBuf::from(self.cell().dir_name()).join(format!("{}-s{}", self.method.name(), self.seed))
@@ -704,12 +712,18 @@ pub struct RunResult {
     pub success: f64,
     /// Mean test episode length.
     pub mean_length: f64,
+    /// The reward it was trained with ([`docir_sim::task::reward_id`]); empty in results
+    /// written before rewards were named (a Pick reward that plateaued short of success).
+    #[serde(default)]
+    pub reward: String,
 }
 
 impl RunResult {
-    /// Whether this result belongs to `k` and is internally consistent.
+    /// Whether this result belongs to `k`, was trained with `k`'s reward and is internally
+    /// consistent.
     pub fn matches(&self, k: &RunKey) -> bool {
-        self.task == task_name(k.task)
+        self.reward == k.reward()
+            && self.task == task_name(k.task)
             && self.target == target_name(k.target)
             && self.cubes == k.cubes
             && self.plates == k.plates
@@ -855,13 +869,13 @@ pub fn paper_number(c: &Cell, method: Method) -> Option<f64> {
 /// `table1.csv`: one row per finished run, in the spec's order.
 pub fn results_csv(spec: &GridSpec) -> (String, usize) {
     let mut out = String::from(
-        "task,target,cubes,plates,method,seed,env_steps,wall_clock_s,best_step,selection_success,test_episodes,test_successes,success,mean_length\n",
+        "task,target,cubes,plates,method,seed,env_steps,wall_clock_s,best_step,selection_success,test_episodes,test_successes,success,mean_length,reward\n",
     );
     let mut n = 0;
     for k in spec.runs() {
         if let RunState::Done(r) = run_state(spec, &k) {
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{:.1},{},{:.4},{},{},{:.4},{:.2}\n",
+                "{},{},{},{},{},{},{},{:.1},{},{:.4},{},{},{:.4},{:.2},{}\n",
                 r.task,
                 r.target,
                 r.cubes,
@@ -875,7 +889,8 @@ pub fn results_csv(spec: &GridSpec) -> (String, usize) {
                 r.test_episodes,
                 r.test_successes,
                 r.success,
-                r.mean_length
+                r.mean_length,
+                r.reward
             ));
             n += 1;
         }
@@ -1287,9 +1302,22 @@ time = "01:00:00"
             test_successes: 3,
             success: 0.3,
             mean_length: 20.0,
+            reward: k.reward().into(),
         };
         write_result(&dir, &r).unwrap();
         assert!(read_result(&dir).unwrap().matches(&k));
+        // Trained with another reward (or before rewards were named): not this run's result.
+        for reward in ["", "pick/goal-distance"] {
+            write_result(
+                &dir,
+                &RunResult {
+                    reward: reward.into(),
+                    ..r.clone()
+                },
+            )
+            .unwrap();
+            assert!(!read_result(&dir).unwrap().matches(&k), "{reward:?}");
+        }
         // Truncated: not a result.
         let text = fs::read_to_string(dir.join(RESULT_FILE)).unwrap();
         fs::write(dir.join(RESULT_FILE), &text[..text.len() / 2]).unwrap();

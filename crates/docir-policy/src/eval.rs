@@ -158,6 +158,54 @@ pub struct EpisodeOutcome {
     pub length: u32,
     /// Undiscounted return.
     pub ret: f64,
+    /// Steps that ended with an object held (whichever: a wrong cube counts).
+    #[serde(default)]
+    pub grasped_steps: u32,
+    /// It ended because another object was displaced.
+    #[serde(default)]
+    pub displaced: bool,
+    /// Closest the TCP came to the object of interest (Place: to the place goal), m.
+    #[serde(default)]
+    pub min_distance: f32,
+}
+
+/// Why an episode failed, from its outcome: what a reader looks at first when a policy
+/// stalls (a reward optimum short of success shows as `Held` on most episodes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Failure {
+    /// Another object was moved past the tolerance (the episode ended there).
+    Displaced,
+    /// Nothing was ever held.
+    NeverHeld,
+    /// Something was held at some point but the task was not completed in time.
+    Held,
+}
+
+impl Failure {
+    /// `displaced`, `never-held` or `held`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Failure::Displaced => "displaced",
+            Failure::NeverHeld => "never-held",
+            Failure::Held => "held",
+        }
+    }
+}
+
+impl EpisodeOutcome {
+    /// `None` for a success, else why it failed.
+    pub fn failure(&self) -> Option<Failure> {
+        if self.success {
+            None
+        } else if self.displaced {
+            Some(Failure::Displaced)
+        } else if self.grasped_steps == 0 {
+            Some(Failure::NeverHeld)
+        } else {
+            Some(Failure::Held)
+        }
+    }
 }
 
 struct Slot {
@@ -167,6 +215,24 @@ struct Slot {
     ret: f64,
     len: u32,
     success: bool,
+    grasped: u32,
+    displaced: bool,
+    min_distance: f32,
+}
+
+impl Slot {
+    fn new(k: usize, obs: Observation) -> Self {
+        Slot {
+            k,
+            obs,
+            ret: 0.0,
+            len: 0,
+            success: false,
+            grasped: 0,
+            displaced: false,
+            min_distance: f32::INFINITY,
+        }
+    }
 }
 
 /// Runs test episodes `first_index..first_index + episodes` ([`SeedSet::Test`]): the
@@ -249,13 +315,7 @@ pub fn evaluate_episodes<E: Env + Send>(
     for env in envs.iter_mut() {
         if next < episodes {
             let obs = env.reset(seed_of(next)).map_err(sim)?;
-            slots.push(Some(Slot {
-                k: next,
-                obs,
-                ret: 0.0,
-                len: 0,
-                success: false,
-            }));
+            slots.push(Some(Slot::new(next, obs)));
             next += 1;
         } else {
             slots.push(None);
@@ -290,6 +350,9 @@ pub fn evaluate_episodes<E: Env + Send>(
             slot.ret += f64::from(step.reward);
             slot.len += 1;
             slot.success |= step.info.success;
+            slot.grasped += u32::from(step.info.grasped);
+            slot.displaced |= step.info.displaced;
+            slot.min_distance = slot.min_distance.min(step.info.tcp_to_target);
             if step.terminated || step.truncated {
                 done += 1;
                 outcomes[slot.k] = Some(EpisodeOutcome {
@@ -298,16 +361,13 @@ pub fn evaluate_episodes<E: Env + Send>(
                     success: slot.success,
                     length: slot.len,
                     ret: slot.ret,
+                    grasped_steps: slot.grasped,
+                    displaced: slot.displaced,
+                    min_distance: slot.min_distance,
                 });
                 if next < episodes {
                     let obs = envs[i].reset(seed_of(next)).map_err(sim)?;
-                    *slot = Slot {
-                        k: next,
-                        obs,
-                        ret: 0.0,
-                        len: 0,
-                        success: false,
-                    };
+                    *slot = Slot::new(next, obs);
                     next += 1;
                 } else {
                     slots[i] = None;

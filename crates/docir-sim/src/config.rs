@@ -404,6 +404,35 @@ pub struct TaskConfig {
     /// Place start states: a state bank file; `None` generates each start state by running the
     /// scripted expert on Pick from the episode seed (deterministic, no rendering).
     pub place_bank: Option<PathBuf>,
+    /// How Pick's dense reward pays for lifting a held cube.
+    pub pick_shaping: PickShaping,
+}
+
+/// How Pick's dense reward pays for lifting the held cube ([`crate::task::evaluate`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum PickShaping {
+    /// `(reach + held + 2·lift) / 4` with `lift = clamp(Δz / lift_height, 0, 1)` while held:
+    /// holding the cube where it lies earns about half of success's reward per step, and each
+    /// centimetre of lift a tenth.
+    #[default]
+    LiftProgress,
+    /// `(reach + held + lift) / 3` with `lift = 1 − tanh(5‖cube − goal‖)` and the goal
+    /// `lift_height + 1 cm` above the start, ManiSkill's form (the reward before 2026-12-15):
+    /// holding the cube where it lies already earns 0.89 of success's reward per step, a
+    /// plateau where PPO stopped in 3 of 6 fixed-target DOCIR runs (held, pushed along the
+    /// table, never lifted: docs/RESULTS.md).
+    GoalDistance,
+}
+
+impl PickShaping {
+    /// `lift-progress` | `goal-distance`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            PickShaping::LiftProgress => "lift-progress",
+            PickShaping::GoalDistance => "goal-distance",
+        }
+    }
 }
 
 impl Default for TaskConfig {
@@ -414,6 +443,7 @@ impl Default for TaskConfig {
             terminate_on_displacement: true,
             place_xy_tolerance: 0.025,
             place_bank: None,
+            pick_shaping: PickShaping::default(),
         }
     }
 }

@@ -11,18 +11,30 @@
 //! more than the tolerance.
 //!
 //! **Reward** (dense, in `[0, 1]`, ManiSkill style, 1 on success, 0 on displacement failure):
-//! Pick: `(reach + grasped + grasped·lift) / 3 − 0.25·min(1, d_max / tol)` with
-//! `reach = 1 − tanh(5‖tcp − cube‖)` and `lift = 1 − tanh(5‖cube − goal‖)`,
-//! `goal = start + (0, 0, lift_height + 0.01)`. Place: `(held_or_placed + approach + release) / 3`
+//! Pick: `(reach + grasped + 2·grasped·lift) / 4 − 0.25·min(1, d_max / tol)` with
+//! `reach = 1 − tanh(5‖tcp − cube‖)` and `lift = clamp(Δz / lift_height, 0, 1)`
+//! ([`PickShaping::LiftProgress`]; [`PickShaping::GoalDistance`] is the earlier form). Place: `(held_or_placed + approach + release) / 3`
 //! minus the same penalty, with `approach = 1 − tanh(5‖cube − target‖_xy)` (released above
 //! the target, a cube lands on it), and `release` = 1 once released onto the target, ½ while
 //! the cube is held above it within the placing tolerance and the release is commanded.
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{EnvConfig, TaskKind};
+use crate::config::{EnvConfig, PickShaping, TaskKind};
 use crate::contact::Grasp;
 use crate::scene::{Object, Support};
+
+/// Names the reward `cfg`'s task is trained with, so that results trained with another
+/// reward are told apart (the grid reruns those): `pick/lift-progress`,
+/// `pick/goal-distance`, `place/release` (approach, and half the placed term for commanding
+/// the release over the target).
+pub fn reward_id(cfg: &EnvConfig) -> &'static str {
+    match (cfg.task, cfg.task_params.pick_shaping) {
+        (TaskKind::Pick, PickShaping::LiftProgress) => "pick/lift-progress",
+        (TaskKind::Pick, PickShaping::GoalDistance) => "pick/goal-distance",
+        (TaskKind::Place, _) => "place/release",
+    }
+}
 
 /// Fixed-size head of the privileged state vector (before 3 values per other object):
 /// `tcp (3), opening (1), grasped (1), object (3), object − tcp (3), goal (3), goal − object (3)`.
@@ -108,8 +120,17 @@ pub fn evaluate(
         TaskKind::Pick => {
             let d_reach = dist(tcp, obj.pos);
             let lifted = obj.pos[2] - obj.start_pos[2] >= tp.lift_height;
-            let lift = if held { tanh(dist(obj.pos, g)) } else { 0.0 };
-            let raw = (tanh(d_reach) + f64::from(u8::from(held)) + lift) / 3.0;
+            let held_f = f64::from(u8::from(held));
+            let raw = match tp.pick_shaping {
+                PickShaping::LiftProgress => {
+                    let lift = ((obj.pos[2] - obj.start_pos[2]) / tp.lift_height).clamp(0.0, 1.0);
+                    (tanh(d_reach) + held_f + 2.0 * held_f * lift) / 4.0
+                }
+                PickShaping::GoalDistance => {
+                    let lift = if held { tanh(dist(obj.pos, g)) } else { 0.0 };
+                    (tanh(d_reach) + held_f + lift) / 3.0
+                }
+            };
             (raw, held && lifted, d_reach)
         }
         TaskKind::Place => {
@@ -182,5 +203,91 @@ pub fn write_state(
         if i != m {
             out.extend(obj.pos.iter().map(|&v| v as f32));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TaskConfig;
+    use crate::scene::{ObjectKind, Shape};
+
+    fn cube(pos: [f64; 3]) -> Object {
+        Object {
+            kind: ObjectKind::Cube,
+            shape: Shape::Cube { half: 0.02 },
+            colour: [200, 40, 40],
+            pos,
+            yaw: 0.0,
+            start_pos: [pos[0], pos[1], 0.02],
+            support: Support::Table,
+            seg_id: 1,
+        }
+    }
+
+    /// Pick reward with the target cube held 1 cm under the TCP, lifted `dz` above its start.
+    fn held_reward(shaping: PickShaping, dz: f64) -> TaskEval {
+        let mut cfg = EnvConfig::default();
+        cfg.task = TaskKind::Pick;
+        cfg.task_params.pick_shaping = shaping;
+        let t = TaskTargets {
+            task: TaskKind::Pick,
+            target: 0,
+            held_cube: None,
+        };
+        let objects = [cube([0.5, 0.0, 0.02 + dz]), cube([0.6, 0.1, 0.02])];
+        let grasp = Grasp {
+            object: 0,
+            rel: [0.0, 0.0, 0.01],
+            width: 0.04,
+        };
+        evaluate(
+            &cfg,
+            &t,
+            &objects,
+            Some(&grasp),
+            [0.5, 0.0, 0.03 + dz],
+            false,
+        )
+    }
+
+    #[test]
+    fn lifting_pays_and_holding_in_place_is_well_short_of_success() {
+        let r = |dz| held_reward(PickShaping::LiftProgress, dz);
+        // Holding where it lies earns about half of what success does per step.
+        let hold = r(0.0).reward;
+        assert!((0.45..0.55).contains(&hold), "{hold}");
+        // Each centimetre of lift pays a tenth of success, up to the lift height.
+        let mut last = hold;
+        for cm in 1..5 {
+            let e = r(0.01 * f64::from(cm));
+            assert!(!e.success);
+            assert!(e.reward > last + 0.09, "{cm} cm: {} after {last}", e.reward);
+            last = e.reward;
+        }
+        let top = r(0.05);
+        assert!(top.success && top.reward == 1.0, "{top:?}");
+        // The earlier form saturates before success: that plateau is the reason for the change.
+        let old = held_reward(PickShaping::GoalDistance, 0.0).reward;
+        assert!(old > 0.85, "{old}");
+        assert_ne!(
+            reward_id(&EnvConfig::default()),
+            reward_id(&EnvConfig {
+                task_params: TaskConfig {
+                    pick_shaping: PickShaping::GoalDistance,
+                    ..TaskConfig::default()
+                },
+                ..EnvConfig::default()
+            })
+        );
+    }
+
+    #[test]
+    fn the_shaping_defaults_to_lift_progress_in_files_that_do_not_name_it() {
+        let t: TaskConfig = toml::from_str("lift_height = 0.05").unwrap();
+        assert_eq!(t.pick_shaping, PickShaping::LiftProgress);
+        let t: TaskConfig = toml::from_str("pick_shaping = \"goal-distance\"").unwrap();
+        assert_eq!(t.pick_shaping, PickShaping::GoalDistance);
+        assert!(toml::from_str::<TaskConfig>("pick_shaping = \"height\"").is_err());
     }
 }
