@@ -82,6 +82,8 @@ enum Cmd {
 }
 
 fn main() -> Result<()> {
+    // Large tensors are made afresh every step: keep them in the heap (see its docs).
+    docir_policy::tune_allocator();
     match Args::parse().cmd {
         Cmd::Run { spec, workers } => run(&spec, workers),
         Cmd::Job {

@@ -127,6 +127,8 @@ fn real_world(mut cfg: EnvConfig) -> EnvConfig {
 }
 
 fn main() -> Result<()> {
+    // Large tensors are made afresh every step: keep them in the heap (see its docs).
+    docir_policy::tune_allocator();
     let args = Args::parse();
     // Before candle or rayon start any thread pool.
     std::env::set_var("RAYON_NUM_THREADS", args.threads.max(1).to_string());

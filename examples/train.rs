@@ -119,6 +119,8 @@ fn parse_target(s: &str) -> Result<TargetMode, String> {
 }
 
 fn main() -> Result<()> {
+    // Large tensors are made afresh every step: keep them in the heap (see its docs).
+    docir_policy::tune_allocator();
     let a = Args::parse();
     let device = docir_policy::device(&a.device)?;
     let mut env = match &a.env_config {

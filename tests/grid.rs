@@ -177,6 +177,11 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     let redone = read_result(&pick_dir).unwrap();
     assert!(redone.matches(&pick));
     assert_eq!(redone.reward, "pick/lift-progress");
+    let log = std::fs::read_to_string(pick_dir.join("log.txt")).unwrap();
+    assert!(
+        log.contains("moved to") && log.contains("training"),
+        "{log}"
+    );
     assert_eq!(
         std::fs::read(place_dir.join("result.json")).unwrap(),
         place_bytes

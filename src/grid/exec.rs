@@ -138,6 +138,13 @@ fn train(
     log: &mut dyn FnMut(&str),
 ) -> Result<JobOutcome, GridError> {
     let dir = spec.run_dir(k);
+    if let Some((aside, trained)) = set_aside_if_stale(spec, k)? {
+        log(&format!(
+            "{job}: trained with reward {trained} (now {}): moved to {}",
+            k.reward(),
+            aside.display()
+        ));
+    }
     let Some(_lock) = RunLock::try_take(&dir)? else {
         return Ok(JobOutcome::Busy);
     };
@@ -146,32 +153,7 @@ fn train(
         return Ok(JobOutcome::AlreadyDone);
     }
     let opts = run_options(spec, k);
-    let mut resume = dir.join("run.json").exists();
-    let mut _lock = _lock;
-    if resume {
-        let trained = trained_reward(&dir.join("run.json"));
-        if trained.as_deref() != Some(k.reward()) {
-            // Trained with another reward: neither resumed nor reported, kept aside.
-            // Renamed with its lock held (the lock follows the directory), so no other
-            // process starts on it in between.
-            let aside = aside_dir(&dir, trained.as_deref().unwrap_or("unknown-reward"));
-            std::fs::rename(&dir, &aside).map_err(|e| GridError::Io {
-                path: dir.display().to_string(),
-                message: format!("moving a run trained with another reward aside: {e}"),
-            })?;
-            log(&format!(
-                "{job}: trained with reward {} (now {}): moved to {}",
-                trained.as_deref().unwrap_or("unknown"),
-                k.reward(),
-                aside.display()
-            ));
-            let Some(l) = RunLock::try_take(&dir)? else {
-                return Ok(JobOutcome::Busy);
-            };
-            _lock = l;
-            resume = false;
-        }
-    }
+    let resume = dir.join("run.json").exists();
     log(&format!(
         "{job}: {} to {} env steps",
         if resume { "resuming" } else { "training" },
@@ -252,6 +234,38 @@ pub fn trained_reward(run_json: &Path) -> Option<String> {
         cfg.task_params.pick_shaping = docir_sim::config::PickShaping::GoalDistance;
     }
     Some(docir_sim::task::reward_id(&cfg).to_string())
+}
+
+/// Moves `k`'s run directory aside when it was trained with another reward than `k`'s (it
+/// is neither resumed nor reported, and nothing in it is lost): returns where it went and
+/// the reward it had. `None` when there is no run, it is `k`'s, or another process holds it.
+///
+/// # Errors
+/// [`GridError::Io`] when the directory cannot be locked or renamed.
+pub fn set_aside_if_stale(
+    spec: &GridSpec,
+    k: &RunKey,
+) -> Result<Option<(std::path::PathBuf, String)>, GridError> {
+    let dir = spec.run_dir(k);
+    let run_json = dir.join("run.json");
+    if !run_json.exists() {
+        return Ok(None);
+    }
+    let trained = trained_reward(&run_json).unwrap_or_else(|| "unknown-reward".into());
+    if trained == k.reward() {
+        return Ok(None);
+    }
+    // Renamed with its lock held (the lock follows the directory), so no other process
+    // starts on it in between.
+    let Some(_lock) = RunLock::try_take(&dir)? else {
+        return Ok(None);
+    };
+    let aside = aside_dir(&dir, &trained);
+    std::fs::rename(&dir, &aside).map_err(|e| GridError::Io {
+        path: dir.display().to_string(),
+        message: format!("moving a run trained with another reward aside: {e}"),
+    })?;
+    Ok(Some((aside, trained)))
 }
 
 /// `docir-s1.pick-goal-distance` beside `dir` (`-2`, `-3`, … if taken).

@@ -212,6 +212,11 @@ pub fn run_pool(
 
 fn spawn(spec: &GridSpec, spec_path: &Path, exe: &Path, job: &Job) -> Result<Child, GridError> {
     let (stage, i) = index_of(spec, job);
+    // Before the log is opened: a run moved aside takes its log with it.
+    let aside = match job {
+        Job::Train(k) => super::exec::set_aside_if_stale(spec, k)?,
+        Job::Bank(_) => None,
+    };
     let log = log_path(spec, job);
     if let Some(d) = log.parent() {
         std::fs::create_dir_all(d).map_err(|e| GridError::Io {
@@ -229,7 +234,15 @@ fn spawn(spec: &GridSpec, spec_path: &Path, exe: &Path, job: &Job) -> Result<Chi
                 message: e.to_string(),
             })
     };
-    let (out, err) = (open()?, open()?);
+    let (mut out, err) = (open()?, open()?);
+    if let Some((dir, trained)) = aside {
+        use std::io::Write as _;
+        let _ = writeln!(
+            out,
+            "{job}: trained with reward {trained}: moved to {}",
+            dir.display()
+        );
+    }
     Command::new(exe)
         .arg("job")
         .arg("--spec")

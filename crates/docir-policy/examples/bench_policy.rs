@@ -301,8 +301,7 @@ fn ms(n: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> Result<f64> {
 /// for the direct channels-last kernel and for im2col + gemm.
 fn profile_convs(cfg: &EncoderConfig, n: usize, backends: [bool; 2]) -> Result<()> {
     use docir_policy::conv::direct::{conv2d_nhwc, ActLayout};
-    use docir_policy::conv::{conv2d, tune_allocator, ConvSpec};
-    tune_allocator();
+    use docir_policy::conv::{conv2d, ConvSpec};
     let dev = &Device::Cpu;
     let (mut c, mut h) = (cfg.in_channels, cfg.height);
     for (i, l) in cfg.kind.layers().iter().enumerate() {
@@ -468,6 +467,8 @@ fn bench(args: &Args, kind: EncoderKind) -> Result<Row> {
 }
 
 fn main() -> Result<()> {
+    // As the trainer does: large tensors stay in the heap.
+    docir_policy::tune_allocator();
     let args = Args::parse();
     let kinds: Vec<EncoderKind> = match (&args.encoder, args.reference_only) {
         (_, true) => vec![EncoderKind::NatureCnn],

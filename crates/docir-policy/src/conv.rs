@@ -99,26 +99,6 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, spec: ConvSpec) -> Res
         .apply_op3(&w.contiguous()?, &b, FusedConv2d { spec })
 }
 
-/// Keeps glibc from returning every large freed block to the kernel.
-///
-/// By default glibc serves allocations above a (dynamic) threshold with `mmap` and unmaps
-/// them on free, so each training step's activations and gradients (tens of MB) page-fault
-/// in afresh: that cost as much as the convolutions' backward here. This raises the mmap
-/// threshold to its 32 MiB maximum and disables heap trimming. Called by
-/// [`crate::encoder::Encoder::new`]; idempotent; a no-op off glibc.
-pub fn tune_allocator() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        #[cfg(all(target_os = "linux", target_env = "gnu"))]
-        // SAFETY: mallopt only sets allocator parameters; it is called once, before the
-        // large allocations it concerns, and takes plain integers.
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-        }
-    });
-}
-
 /// A convolution layer holding its weight and bias, running through [`conv2d`].
 #[derive(Clone, Debug)]
 pub struct Conv2d {

@@ -184,9 +184,7 @@ pub struct Encoder {
 impl Encoder {
     /// Builds the encoder, creating or loading its parameters through `vb` (Kaiming-normal
     /// weights and zero biases when created; see [`reinit`] for a seeded initialisation).
-    /// Also calls [`crate::conv::tune_allocator`] (large freed blocks stay in the heap).
     pub fn new(cfg: &EncoderConfig, vb: VarBuilder) -> Result<Self> {
-        crate::conv::tune_allocator();
         let flat = cfg.flat_dim()?;
         let mut c = cfg.in_channels;
         let mut convs = Vec::new();

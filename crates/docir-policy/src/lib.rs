@@ -9,6 +9,7 @@ pub mod encoder;
 pub mod optim;
 
 pub mod actor_critic;
+mod allocator;
 pub mod backbone;
 pub mod checkpoint;
 pub mod device;
@@ -24,6 +25,7 @@ pub mod train;
 pub mod venv;
 
 pub use actor_critic::{ActionAndValue, ActorCritic, PolicyConfig};
+pub use allocator::tune_allocator;
 pub use device::device;
 pub use error::{OutputComponent, PolicyError, Result};
 pub use obs::{Camera, Method, ObsBatch, ObsEncoder, ObsSpec, ObsTensors};

@@ -1,0 +1,27 @@
+//! The process's allocator settings, for binaries that train or evaluate.
+// mallopt is the only way to set glibc's allocator parameters.
+#![allow(unsafe_code)]
+
+/// Keeps glibc from handing every large block back to the kernel, for a process that trains
+/// or evaluates: call it first thing in `main` (it changes the allocator for the whole
+/// process, so a library never calls it for you).
+///
+/// By default glibc serves allocations above 32 MiB at most with their own `mmap` and unmaps
+/// them on free. A PPO minibatch's images, activations and gradients are 12–100 MB tensors
+/// made afresh every step, so each one page-faulted in again: a quarter of a training run's
+/// time went to the kernel (sys 10.8 s of 43.7 s for 20k env steps on one thread). This
+/// serves every allocation from the heap (`M_MMAP_MAX = 0`) and never trims it, so freed
+/// blocks are reused: sys 0.35 s, wall −15 % (docs/BENCHMARKS.md). The heap keeps its peak
+/// size for the life of the process. Idempotent; a no-op off glibc.
+pub fn tune_allocator() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        // SAFETY: mallopt only sets allocator parameters and takes plain integers; glibc
+        // serialises it against concurrent allocations.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_MAX, 0);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        }
+    });
+}
