@@ -494,11 +494,7 @@ impl ActorCritic {
                 .enumerate()
                 .map(|(i, enc)| -> Result<Tensor> {
                     // Stack the groups into the batch: one shared CNN per view.
-                    let x = images
-                        .narrow(1, i, 1)?
-                        .reshape((n * g, c, h, w))?
-                        .to_dtype(DType::F32)?
-                        .affine(1.0 / 255.0, 0.0)?;
+                    let x = crate::obs::view_images_f32(images, i)?;
                     let f = enc.forward(&x)?;
                     let fd = f.dim(1)?;
                     Ok(f.reshape((n, g * fd))?)

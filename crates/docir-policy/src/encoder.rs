@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::direct::{conv2d_nhwc, ActLayout};
+use crate::conv::direct::{conv2d_nhwc, conv_stack_nhwc, ActLayout};
 use crate::conv::{out_size, Conv2d, ConvSpec};
 
 /// Which convolution stack an [`Encoder`] uses.
@@ -243,13 +243,24 @@ impl Encoder {
     /// The forward through the direct kernel, channels-last between the layers.
     fn forward_direct(&self, xs: &Tensor) -> Result<Tensor> {
         let n = xs.dim(0)?;
-        // Channels-last between the layers: the direct kernel's natural output.
-        let mut x = xs.clone();
-        let mut layout = ActLayout::Nchw;
-        for conv in &self.convs {
-            x = conv2d_nhwc(&x, layout, &conv.weight, conv.bias.as_ref(), conv.spec)?;
-            layout = ActLayout::Nhwc;
-        }
+        // Channels-last between the layers (the direct kernel's natural output), as one op.
+        let x = match self
+            .convs
+            .iter()
+            .map(|c| c.bias.as_ref().map(|b| (&c.weight, b, c.spec)))
+            .collect::<Option<Vec<_>>>()
+        {
+            Some(layers) => conv_stack_nhwc(xs, &layers)?,
+            None => {
+                let mut x = xs.clone();
+                let mut layout = ActLayout::Nchw;
+                for conv in &self.convs {
+                    x = conv2d_nhwc(&x, layout, &conv.weight, conv.bias.as_ref(), conv.spec)?;
+                    layout = ActLayout::Nhwc;
+                }
+                x
+            }
+        };
         // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
         let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
         self.fc.forward(&x)?.relu()

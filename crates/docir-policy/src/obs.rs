@@ -363,6 +363,83 @@ impl ObsBatch {
     }
 }
 
+/// View `view` of `u8 [N, views, groups, C, H, W]` images as the encoder's input:
+/// `f32 [N·groups, C, H, W]` in `[0, 1]` (`x / 255`, bit for bit as
+/// `to_dtype(F32)?.affine(1/255, 0)`).
+///
+/// On the CPU this is one pass straight from the batch: the narrow + copy, the conversion and
+/// the scaling as candle's three ops cost 17 % of a training run (three passes over the
+/// images and two f32 intermediates per view and minibatch). Elsewhere it is those ops.
+///
+/// # Errors
+/// Images of another rank or dtype, a view out of range.
+pub fn view_images_f32(images: &Tensor, view: usize) -> Result<Tensor> {
+    let &[n, v, g, c, h, w] = images.dims() else {
+        return Err(PolicyError::Config(alloc::format!(
+            "images of shape {:?}, expected [N, views, groups, C, H, W]",
+            images.dims()
+        )));
+    };
+    if view >= v || images.dtype() != candle_core::DType::U8 {
+        return Err(PolicyError::Config(alloc::format!(
+            "view {view} of {v} views of {:?} images (expected u8)",
+            images.dtype()
+        )));
+    }
+    if !images.device().is_cpu() {
+        return Ok(images
+            .narrow(1, view, 1)?
+            .reshape((n * g, c, h, w))?
+            .to_dtype(candle_core::DType::F32)?
+            .affine(1.0 / 255.0, 0.0)?);
+    }
+    Ok(images.apply_op1_no_bwd(&ViewToUnitF32 { view })?)
+}
+
+/// [`view_images_f32`]'s CPU op (the images are never a variable, so no backward).
+struct ViewToUnitF32 {
+    view: usize,
+}
+
+impl candle_core::CustomOp1 for ViewToUnitF32 {
+    fn name(&self) -> &'static str {
+        "view-to-unit-f32"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let candle_core::CpuStorage::U8(data) = storage else {
+            candle_core::bail!("view-to-unit-f32: images must be u8");
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("view-to-unit-f32: images must be contiguous");
+        };
+        let &[n, v, g, c, h, w] = layout.dims() else {
+            candle_core::bail!("view-to-unit-f32: images must be [N, views, groups, C, H, W]");
+        };
+        let data = &data[start..end];
+        let per_view = g * c * h * w;
+        // The same constant and rounding as `affine(1/255, 0)`: x · f32(1/255).
+        let scale = (1.0f64 / 255.0) as f32;
+        let mut out = Vec::with_capacity(n * per_view);
+        for i in 0..n {
+            let off = (i * v + self.view) * per_view;
+            out.extend(
+                data[off..off + per_view]
+                    .iter()
+                    .map(|&x| f32::from(x) * scale),
+            );
+        }
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((n * g, c, h, w)),
+        ))
+    }
+}
+
 /// Network inputs on a device.
 #[derive(Debug, Clone)]
 pub struct ObsTensors {
@@ -549,5 +626,41 @@ impl ObsEncoder {
         let mut batch = ObsBatch::zeros(&self.spec, obs.len());
         self.write_all(obs, &mut batch)?;
         Ok(batch)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+
+    #[test]
+    fn a_view_converts_as_candles_ops_do_bit_for_bit() {
+        let dims = (3usize, 2usize, 3usize, 4usize, 5usize, 6usize);
+        let len = dims.0 * dims.1 * dims.2 * dims.3 * dims.4 * dims.5;
+        let data: Vec<u8> = (0..len).map(|i| (i * 37 % 256) as u8).collect();
+        let images = Tensor::from_vec(data, dims, &Device::Cpu).unwrap();
+        for view in 0..2 {
+            let ours = view_images_f32(&images, view).unwrap();
+            let theirs = images
+                .narrow(1, view, 1)
+                .unwrap()
+                .reshape((9, 4, 5, 6))
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap()
+                .affine(1.0 / 255.0, 0.0)
+                .unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            let (a, b) = (
+                ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                theirs.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            );
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+        assert!(view_images_f32(&images, 2).is_err());
+        let f = images.to_dtype(DType::F32).unwrap();
+        assert!(view_images_f32(&f, 0).is_err());
+        assert!(view_images_f32(&images.flatten_all().unwrap(), 0).is_err());
     }
 }

@@ -781,6 +781,209 @@ impl CustomOp3 for DirectConv {
     }
 }
 
+/// A stack of convolutions from `[N, C, H, W]` images to the last layer's channels-last
+/// `[N, OH, OW, O]` map, each `relu?(conv(x, w) + b)`: `layers` is `(weight, bias, spec)`
+/// per layer, channels-last between them.
+///
+/// The same arithmetic as [`conv2d_nhwc`] layer after layer, bit for bit, as one op whose
+/// backward walks the layers itself: in candle's graph each layer's output would get its
+/// gradient by being zeroed and then added to (a pass of `memset` and one of `add` over every
+/// activation, 8 % of a training run). The layers' outputs stay with the op until the
+/// result is dropped, as the graph would hold them. The images get no gradient: a layer 0
+/// with `input_grad` on an input that is a variable, or any layer the direct kernel does not
+/// handle, runs [`conv2d_nhwc`] layer by layer instead.
+///
+/// # Errors
+/// Shape mismatches between the layers, and candle errors.
+pub fn conv_stack_nhwc(x: &Tensor, layers: &[(&Tensor, &Tensor, ConvSpec)]) -> Result<Tensor> {
+    let chain = || -> Result<Tensor> {
+        let mut y = x.clone();
+        let mut layout = ActLayout::Nchw;
+        for (w, b, spec) in layers {
+            y = conv2d_nhwc(&y, layout, w, Some(b), *spec)?;
+            layout = ActLayout::Nhwc;
+        }
+        Ok(y)
+    };
+    let cpu_f32 = x.device().is_cpu()
+        && x.dtype() == DType::F32
+        && layers
+            .iter()
+            .all(|(w, b, _)| w.dtype() == DType::F32 && b.dtype() == DType::F32);
+    let Some((_, _, first)) = layers.first() else {
+        bail!("conv_stack_nhwc: no layers");
+    };
+    if !cpu_f32 || (first.input_grad && x.track_op()) {
+        return chain();
+    }
+    let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
+    let mut plans = Vec::with_capacity(layers.len());
+    let mut dims = x.dims().to_vec();
+    let mut layout = ActLayout::Nchw;
+    for (i, (w, b, spec)) in layers.iter().enumerate() {
+        // Only layer 0's input is the images: every later input's gradient is wanted.
+        let spec = ConvSpec {
+            input_grad: i > 0,
+            ..*spec
+        };
+        if spec.padding != 0 || b.dims() != [w.dims4()?.0] {
+            return chain();
+        }
+        let plan = Plan::new(&dims, layout, w.dims(), spec, fast)?;
+        if !plan.supported(spec) {
+            return chain();
+        }
+        let g = plan.g;
+        dims = vec![g.n, g.oh, g.ow, g.o];
+        layout = ActLayout::Nhwc;
+        plans.push(plan);
+    }
+    let flat = |ts: Vec<&Tensor>| -> Result<Tensor> {
+        Tensor::cat(
+            &ts.iter()
+                .map(|t| t.flatten_all())
+                .collect::<Result<Vec<_>>>()?,
+            0,
+        )
+    };
+    let w = flat(layers.iter().map(|l| l.0).collect())?;
+    let b = flat(layers.iter().map(|l| l.1).collect())?;
+    let op = ConvStack {
+        relu: layers.iter().map(|l| l.2.relu).collect(),
+        w_off: offsets(plans.iter().map(|p| p.g.o * p.g.k())),
+        b_off: offsets(plans.iter().map(|p| p.g.o)),
+        plans,
+        saved: std::sync::Mutex::new(Vec::new()),
+    };
+    x.contiguous()?.apply_op3(&w, &b, op)
+}
+
+/// `[0, a, a + b, …]`.
+fn offsets(lens: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut v = vec![0];
+    for l in lens {
+        v.push(v[v.len() - 1] + l);
+    }
+    v
+}
+
+/// [`conv_stack_nhwc`]'s op over (images, every weight flattened, every bias).
+struct ConvStack {
+    plans: Vec<Plan>,
+    relu: Vec<bool>,
+    w_off: Vec<usize>,
+    b_off: Vec<usize>,
+    /// The outputs of every layer but the last (the last is the op's result).
+    saved: std::sync::Mutex<Vec<Vec<f32>>>,
+}
+
+impl CustomOp3 for ConvStack {
+    fn name(&self) -> &'static str {
+        "docir-conv-stack-direct"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g0 = &self.plans[0].g;
+        if l1.dims() != [g0.n, g0.c, g0.h, g0.w] {
+            bail!(
+                "conv_stack_nhwc: op planned for images {:?}, called with {:?}",
+                [g0.n, g0.c, g0.h, g0.w],
+                l1.dims()
+            );
+        }
+        let x = cpu_f32(s1, l1, "input")?;
+        let w = cpu_f32(s2, l2, "weights")?;
+        let b = cpu_f32(s3, l3, "biases")?;
+        let last = self.plans.len() - 1;
+        if w.len() != self.w_off[last + 1] || b.len() != self.b_off[last + 1] {
+            bail!(
+                "conv_stack_nhwc: {} weights and {} biases, expected {} and {}",
+                w.len(),
+                b.len(),
+                self.w_off[last + 1],
+                self.b_off[last + 1]
+            );
+        }
+        let mut saved: Vec<Vec<f32>> = Vec::with_capacity(last);
+        let mut out = Vec::new();
+        for (l, plan) in self.plans.iter().enumerate() {
+            let input = if l == 0 { x } else { &saved[l - 1] };
+            let y = plan.forward(
+                input,
+                &w[self.w_off[l]..self.w_off[l + 1]],
+                &b[self.b_off[l]..self.b_off[l + 1]],
+                self.relu[l],
+            );
+            if l < last {
+                saved.push(y);
+            } else {
+                out = y;
+            }
+        }
+        *self
+            .saved
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = saved;
+        let g = &self.plans[last].g;
+        Ok((CpuStorage::F32(out), Shape::from((g.n, g.oh, g.ow, g.o))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let saved = self
+            .saved
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let last = self.plans.len() - 1;
+        if saved.len() != last {
+            bail!("conv_stack_nhwc: backward before the forward");
+        }
+        let (dw, db) = with_bwd_slices(x, w, res, grad, |[x, w, y_last, gr]| {
+            let mut dws: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
+            let mut dbs: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
+            let mut g = gr.to_vec();
+            for l in (0..=last).rev() {
+                let y: &[f32] = if l == last { y_last } else { &saved[l] };
+                // The output gradient with the fused ReLU's mask applied.
+                if self.relu[l] {
+                    for (gi, yi) in g.iter_mut().zip(y) {
+                        *gi = if *yi > 0.0 { *gi } else { 0.0 };
+                    }
+                }
+                let input = if l == 0 { x } else { &saved[l - 1] };
+                let wl = &w[self.w_off[l]..self.w_off[l + 1]];
+                let (dx, dwl, dbl) = self.plans[l].backward(input, wl, &g, l > 0);
+                dws[l] = dwl;
+                dbs[l] = dbl;
+                if let Some(dx) = dx {
+                    g = dx;
+                }
+            }
+            Ok((dws.concat(), dbs.concat()))
+        })?;
+        let dev = x.device();
+        Ok((
+            None,
+            Some(Tensor::from_vec(dw, w.shape(), dev)?),
+            Some(Tensor::from_vec(db, b.shape(), dev)?),
+        ))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -937,6 +1140,85 @@ mod tests {
         let first = grads();
         for _ in 0..4 {
             assert!(grads() == first, "gradients changed between identical runs");
+        }
+    }
+
+    #[test]
+    fn a_stack_is_its_layers_one_by_one_bit_for_bit() {
+        let dev = &Device::Cpu;
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            v.iter().map(|f| f.to_bits()).collect()
+        };
+        // Compact (with a last layer without ReLU) and NatureCNN.
+        let stacks: [&[(usize, usize, usize, bool)]; 2] = [
+            &[(16, 4, 4, true), (32, 3, 2, true), (32, 3, 1, false)],
+            &[(32, 8, 4, true), (64, 4, 2, true), (64, 3, 1, true)],
+        ];
+        for (si, layers) in stacks.iter().enumerate() {
+            for portable in [false, true] {
+                let mut rng = ChaCha8Rng::seed_from_u64(20 + si as u64);
+                let (n, c, h) = (5, 4, 64);
+                let x =
+                    Tensor::from_vec(rand_vec(n * c * h * h, &mut rng), (n, c, h, h), dev).unwrap();
+                let mut vars = Vec::new();
+                let mut ci = c;
+                for &(o, k, _, _) in layers.iter() {
+                    let w =
+                        Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev)
+                            .unwrap();
+                    let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
+                    vars.push((Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()));
+                    ci = o;
+                }
+                let specs: Vec<ConvSpec> = layers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &(_, _, stride, relu))| ConvSpec {
+                        stride,
+                        padding: 0,
+                        relu,
+                        input_grad: i > 0,
+                    })
+                    .collect();
+                set_force_portable(portable);
+                let run = |stacked: bool| {
+                    let y = if stacked {
+                        let l: Vec<(&Tensor, &Tensor, ConvSpec)> = vars
+                            .iter()
+                            .zip(&specs)
+                            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), *s))
+                            .collect();
+                        conv_stack_nhwc(&x, &l).unwrap()
+                    } else {
+                        let mut y = x.clone();
+                        let mut layout = ActLayout::Nchw;
+                        for ((w, b), s) in vars.iter().zip(&specs) {
+                            y = conv2d_nhwc(&y, layout, w, Some(b), *s).unwrap();
+                            layout = ActLayout::Nhwc;
+                        }
+                        y
+                    };
+                    let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                    let mut out = vec![bits(&y)];
+                    for (w, b) in &vars {
+                        out.push(bits(g.get(w).unwrap()));
+                        out.push(bits(g.get(b).unwrap()));
+                    }
+                    out
+                };
+                let (stacked, chained) = (run(true), run(false));
+                set_force_portable(false);
+                assert_eq!(stacked.len(), chained.len());
+                for (i, (a, b)) in stacked.iter().zip(&chained).enumerate() {
+                    assert!(
+                        a == b,
+                        "stack {si}, portable {portable}: tensor {i} differs"
+                    );
+                }
+                // Some gradient is not zero (else the comparison proves little).
+                assert!(stacked[1].iter().any(|&v| v != 0));
+            }
         }
     }
 
