@@ -494,8 +494,7 @@ impl ActorCritic {
                 .enumerate()
                 .map(|(i, enc)| -> Result<Tensor> {
                     // Stack the groups into the batch: one shared CNN per view.
-                    let x = crate::obs::view_images_f32(images, i)?;
-                    let f = enc.forward(&x)?;
+                    let f = enc.forward_view(images, i)?;
                     let fd = f.dim(1)?;
                     Ok(f.reshape((n, g * fd))?)
                 })

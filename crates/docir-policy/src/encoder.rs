@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::direct::{conv2d_nhwc, conv_stack_nhwc, ActLayout};
+use crate::conv::direct::{conv2d_nhwc, conv_stack_images, conv_stack_nhwc, ActLayout};
 use crate::conv::{out_size, Conv2d, ConvSpec};
 
 /// Which convolution stack an [`Encoder`] uses.
@@ -264,6 +264,46 @@ impl Encoder {
         // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
         let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
         self.fc.forward(&x)?.relu()
+    }
+}
+
+impl Encoder {
+    /// The features `[N·groups, out_dim]` of view `view` of `u8 [N, views, groups, C, H, W]`
+    /// images (0–255): as [`Module::forward`] on [`crate::obs::view_images_f32`]'s images,
+    /// bit for bit, with the conversion inside the first convolution on the CPU.
+    ///
+    /// # Errors
+    /// Images of another shape than configured, and candle errors.
+    pub fn forward_view(&self, images: &Tensor, view: usize) -> Result<Tensor> {
+        let dims = images.dims();
+        let cfg = &self.cfg;
+        if dims.len() != 6 || dims[3..] != [cfg.in_channels, cfg.height, cfg.width] {
+            bail!(
+                "encoder: got images {dims:?}, configured for [N, views, groups, {}, {}, {}]",
+                cfg.in_channels,
+                cfg.height,
+                cfg.width
+            );
+        }
+        let layers: Option<Vec<_>> = self
+            .convs
+            .iter()
+            .map(|c| c.bias.as_ref().map(|b| (&c.weight, b, c.spec)))
+            .collect();
+        match layers {
+            Some(layers) if self.direct && images.device().is_cpu() => {
+                let x = conv_stack_images(images, view, &layers)?;
+                let n = x.dim(0)?;
+                // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
+                let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
+                self.fc.forward(&x)?.relu()
+            }
+            _ => {
+                let x = crate::obs::view_images_f32(images, view)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                self.forward(&x)
+            }
+        }
     }
 }
 

@@ -309,12 +309,68 @@ impl ObsBatch {
     }
 
     /// Gathers the rows `rows` of `self` into a new batch.
-    pub fn gather(&self, spec: &ObsSpec, rows: &[usize]) -> ObsBatch {
-        let mut out = ObsBatch::zeros(spec, rows.len());
-        for (d, &s) in rows.iter().enumerate() {
-            out.copy_row(d, self, s);
+    pub fn gather(&self, rows: &[usize]) -> ObsBatch {
+        // Appended row by row, never zeroed first: a minibatch's images are 12 MB.
+        fn rows_of<T: Copy>(src: &[T], n: usize, rows: &[usize]) -> Vec<T> {
+            let len = src.len().checked_div(n).unwrap_or(0);
+            let mut out = Vec::with_capacity(rows.len() * len);
+            for &r in rows {
+                out.extend_from_slice(&src[r * len..(r + 1) * len]);
+            }
+            out
         }
-        out
+        ObsBatch {
+            n: rows.len(),
+            images: rows_of(&self.images, self.n, rows),
+            proprio: rows_of(&self.proprio, self.n, rows),
+            target: rows_of(&self.target, self.n, rows),
+            state: rows_of(&self.state, self.n, rows),
+        }
+    }
+
+    /// As [`ObsBatch::to_tensors`], moving the host buffers into the tensors on the CPU
+    /// instead of copying them.
+    ///
+    /// # Errors
+    /// As [`ObsBatch::to_tensors`].
+    pub fn into_tensors(self, spec: &ObsSpec, device: &Device) -> Result<ObsTensors> {
+        if !device.is_cpu() {
+            return self.to_tensors(spec, device);
+        }
+        let n = self.n;
+        let images = if spec.views() > 0 {
+            Some(Tensor::from_vec(
+                self.images,
+                (
+                    n,
+                    spec.views(),
+                    spec.groups(),
+                    spec.channels(),
+                    spec.height,
+                    spec.width,
+                ),
+                device,
+            )?)
+        } else {
+            None
+        };
+        let proprio = Tensor::from_vec(self.proprio, (n, spec.proprio_dim), device)?;
+        let target = if spec.method.uses_target_embedding() {
+            Some(Tensor::from_vec(self.target, n, device)?)
+        } else {
+            None
+        };
+        let state = if spec.method == Method::State {
+            Some(Tensor::from_vec(self.state, (n, spec.state_dim), device)?)
+        } else {
+            None
+        };
+        Ok(ObsTensors {
+            images,
+            proprio,
+            target,
+            state,
+        })
     }
 
     /// Uploads the batch to `device` as network inputs.

@@ -576,7 +576,7 @@ impl Ppo {
             for start in (0..batch_size).step_by(minibatch_size) {
                 let mb_inds = &b_inds[start..start + minibatch_size];
                 let m = mb_inds.len();
-                let mb_obs = st.obs.gather(&spec, mb_inds).to_tensors(&spec, &device)?;
+                let mb_obs = st.obs.gather(mb_inds).into_tensors(&spec, &device)?;
                 let pick = |src: &[f32]| -> Vec<f32> { mb_inds.iter().map(|&i| src[i]).collect() };
                 let mb_actions: Vec<f32> = mb_inds
                     .iter()

@@ -20,7 +20,7 @@
 // before the first call.
 #![allow(unsafe_code)]
 
-use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
 use super::{cpu_f32, grads_to_tensors, with_bwd_slices, ConvSpec, Geom};
@@ -32,6 +32,46 @@ pub enum ActLayout {
     Nchw,
     /// `[N, H, W, C]` (channels last; what [`conv2d_nhwc`] returns).
     Nhwc,
+}
+
+/// A layer's input: f32 images one after the other, or one view of a `u8
+/// [N, views, groups, C, H, W]` batch converted (`x · scale`) a block at a time, so the f32
+/// images never exist whole (they would be written to memory and read back: 8 % of a
+/// training run).
+#[derive(Clone, Copy)]
+enum Src<'a> {
+    F32(&'a [f32]),
+    U8 {
+        data: &'a [u8],
+        scale: f32,
+        views: usize,
+        view: usize,
+        groups: usize,
+    },
+}
+
+impl<'a> Src<'a> {
+    /// Images `i0..i0 + nb` (of `img` values each), contiguous.
+    fn block(&self, i0: usize, nb: usize, img: usize) -> alloc::borrow::Cow<'a, [f32]> {
+        match *self {
+            Src::F32(x) => alloc::borrow::Cow::Borrowed(&x[i0 * img..(i0 + nb) * img]),
+            Src::U8 {
+                data,
+                scale,
+                views,
+                view,
+                groups,
+            } => {
+                let mut out = Vec::with_capacity(nb * img);
+                for i in i0..i0 + nb {
+                    let (n, g) = (i / groups, i % groups);
+                    let off = ((n * views + view) * groups + g) * img;
+                    out.extend(data[off..off + img].iter().map(|&v| f32::from(v) * scale));
+                }
+                alloc::borrow::Cow::Owned(out)
+            }
+        }
+    }
 }
 
 /// Floats per vector of the kernel.
@@ -479,6 +519,10 @@ impl Plan {
     }
 
     fn forward(&self, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+        self.forward_src(Src::F32(x), w, bias, relu)
+    }
+
+    fn forward_src(&self, x: Src<'_>, w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
         let g = &self.g;
         let (o, p) = (g.o, g.p());
         let wp = self.pack(w, true);
@@ -493,7 +537,8 @@ impl Plan {
         let block = |bi: usize, out_b: OutBuf<'_>| {
             let nb = out_b.len / (p * o);
             let i0 = bi * bsz;
-            let xb = &x[i0 * g.img()..(i0 + nb) * g.img()];
+            let xb = x.block(i0, nb, g.img());
+            let xb: &[f32] = &xb;
             let rows_a = self.corners_of(nb);
             let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
             tiles(
@@ -538,6 +583,16 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+        self.backward_src(Src::F32(x), w, gm, input_grad)
+    }
+
+    fn backward_src(
+        &self,
+        x: Src<'_>,
+        w: &[f32],
+        gm: &[f32],
+        input_grad: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
         let bsz = self.block();
@@ -555,7 +610,8 @@ impl Plan {
         let work = |bi: usize, dxb: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
             let i0 = bi * bsz;
             let nb = bsz.min(g.n - i0);
-            let xb = &x[i0 * g.img()..(i0 + nb) * g.img()];
+            let xb = x.block(i0, nb, g.img());
+            let xb: &[f32] = &xb;
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
@@ -805,57 +861,172 @@ pub fn conv_stack_nhwc(x: &Tensor, layers: &[(&Tensor, &Tensor, ConvSpec)]) -> R
         }
         Ok(y)
     };
-    let cpu_f32 = x.device().is_cpu()
-        && x.dtype() == DType::F32
-        && layers
-            .iter()
-            .all(|(w, b, _)| w.dtype() == DType::F32 && b.dtype() == DType::F32);
     let Some((_, _, first)) = layers.first() else {
         bail!("conv_stack_nhwc: no layers");
     };
-    if !cpu_f32 || (first.input_grad && x.track_op()) {
+    if !(x.device().is_cpu() && x.dtype() == DType::F32) || (first.input_grad && x.track_op()) {
         return chain();
     }
-    let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
-    let mut plans = Vec::with_capacity(layers.len());
-    let mut dims = x.dims().to_vec();
-    let mut layout = ActLayout::Nchw;
-    for (i, (w, b, spec)) in layers.iter().enumerate() {
-        // Only layer 0's input is the images: every later input's gradient is wanted.
-        let spec = ConvSpec {
-            input_grad: i > 0,
-            ..*spec
-        };
-        if spec.padding != 0 || b.dims() != [w.dims4()?.0] {
-            return chain();
+    match ConvStack::plan(x.dims(), layers, None)? {
+        Some(op) => {
+            let (w, b) = ConvStack::flat_params(layers)?;
+            x.contiguous()?.apply_op3(&w, &b, op)
         }
-        let plan = Plan::new(&dims, layout, w.dims(), spec, fast)?;
-        if !plan.supported(spec) {
-            return chain();
-        }
-        let g = plan.g;
-        dims = vec![g.n, g.oh, g.ow, g.o];
-        layout = ActLayout::Nhwc;
-        plans.push(plan);
+        None => chain(),
     }
-    let flat = |ts: Vec<&Tensor>| -> Result<Tensor> {
-        Tensor::cat(
-            &ts.iter()
-                .map(|t| t.flatten_all())
-                .collect::<Result<Vec<_>>>()?,
-            0,
-        )
+}
+
+/// [`conv_stack_nhwc`] on view `view` of `u8 [N, views, groups, C, H, W]` images in
+/// `[0, 1]` (`x / 255`, as [`crate::obs::view_images_f32`]), converted a block of images at a
+/// time inside the first layer: `[N·groups, OH, OW, O]`, bit for bit the same.
+///
+/// # Errors
+/// As [`conv_stack_nhwc`]; images that are not u8 of rank 6, a view out of range.
+pub fn conv_stack_images(
+    images: &Tensor,
+    view: usize,
+    layers: &[(&Tensor, &Tensor, ConvSpec)],
+) -> Result<Tensor> {
+    let &[n, views, groups, c, h, w] = images.dims() else {
+        bail!(
+            "conv_stack_images: images of shape {:?}, expected [N, views, groups, C, H, W]",
+            images.dims()
+        );
     };
-    let w = flat(layers.iter().map(|l| l.0).collect())?;
-    let b = flat(layers.iter().map(|l| l.1).collect())?;
-    let op = ConvStack {
-        relu: layers.iter().map(|l| l.2.relu).collect(),
-        w_off: offsets(plans.iter().map(|p| p.g.o * p.g.k())),
-        b_off: offsets(plans.iter().map(|p| p.g.o)),
-        plans,
-        saved: std::sync::Mutex::new(Vec::new()),
+    if view >= views || images.dtype() != DType::U8 {
+        bail!(
+            "conv_stack_images: view {view} of {views} views of {:?} images (expected u8)",
+            images.dtype()
+        );
+    }
+    let fallback = || -> Result<Tensor> {
+        let x = crate::obs::view_images_f32(images, view)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        conv_stack_nhwc(&x, layers)
     };
-    x.contiguous()?.apply_op3(&w, &b, op)
+    if !images.device().is_cpu() {
+        return fallback();
+    }
+    let source = ImageView {
+        views,
+        view,
+        groups,
+    };
+    match ConvStack::plan(&[n * groups, c, h, w], layers, Some(source))? {
+        Some(op) => {
+            let (w, b) = ConvStack::flat_params(layers)?;
+            images.contiguous()?.apply_op3(&w, &b, op)
+        }
+        None => fallback(),
+    }
+}
+
+/// The view a [`ConvStack`] reads from `u8` images.
+#[derive(Clone, Copy, Debug)]
+struct ImageView {
+    views: usize,
+    view: usize,
+    groups: usize,
+}
+
+impl ConvStack {
+    /// The op for images of `dims` (`[N, C, H, W]`, per image), or `None` when the direct
+    /// kernel does not take every layer.
+    fn plan(
+        dims: &[usize],
+        layers: &[(&Tensor, &Tensor, ConvSpec)],
+        images: Option<ImageView>,
+    ) -> Result<Option<Self>> {
+        if !layers
+            .iter()
+            .all(|(w, b, _)| w.dtype() == DType::F32 && b.dtype() == DType::F32)
+        {
+            return Ok(None);
+        }
+        let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
+        let mut plans = Vec::with_capacity(layers.len());
+        let mut dims = dims.to_vec();
+        let mut layout = ActLayout::Nchw;
+        for (i, (w, b, spec)) in layers.iter().enumerate() {
+            // Only layer 0's input is the images: every later input's gradient is wanted.
+            let spec = ConvSpec {
+                input_grad: i > 0,
+                ..*spec
+            };
+            if spec.padding != 0 || b.dims() != [w.dims4()?.0] {
+                return Ok(None);
+            }
+            let plan = Plan::new(&dims, layout, w.dims(), spec, fast)?;
+            if !plan.supported(spec) {
+                return Ok(None);
+            }
+            let g = plan.g;
+            dims = vec![g.n, g.oh, g.ow, g.o];
+            layout = ActLayout::Nhwc;
+            plans.push(plan);
+        }
+        Ok(Some(ConvStack {
+            relu: layers.iter().map(|l| l.2.relu).collect(),
+            w_off: offsets(plans.iter().map(|p| p.g.o * p.g.k())),
+            b_off: offsets(plans.iter().map(|p| p.g.o)),
+            plans,
+            images,
+            saved: std::sync::Mutex::new(Vec::new()),
+        }))
+    }
+
+    /// Every weight flattened and concatenated, and every bias.
+    fn flat_params(layers: &[(&Tensor, &Tensor, ConvSpec)]) -> Result<(Tensor, Tensor)> {
+        let flat = |ts: Vec<&Tensor>| -> Result<Tensor> {
+            Tensor::cat(
+                &ts.iter()
+                    .map(|t| t.flatten_all())
+                    .collect::<Result<Vec<_>>>()?,
+                0,
+            )
+        };
+        Ok((
+            flat(layers.iter().map(|l| l.0).collect())?,
+            flat(layers.iter().map(|l| l.1).collect())?,
+        ))
+    }
+
+    /// The first layer's input from the op's first argument.
+    fn source<'a>(&self, s: &'a CpuStorage, l: &Layout) -> Result<Src<'a>> {
+        let g0 = &self.plans[0].g;
+        match (self.images, s) {
+            (Some(v), CpuStorage::U8(data)) => {
+                let want = [g0.n / v.groups, v.views, v.groups, g0.c, g0.h, g0.w];
+                if l.dims() != want {
+                    bail!(
+                        "conv_stack_images: op planned for images {want:?}, called with {:?}",
+                        l.dims()
+                    );
+                }
+                let Some((a, b)) = l.contiguous_offsets() else {
+                    bail!("conv_stack_images: images must be contiguous");
+                };
+                Ok(Src::U8 {
+                    data: &data[a..b],
+                    scale: (1.0f64 / 255.0) as f32,
+                    views: v.views,
+                    view: v.view,
+                    groups: v.groups,
+                })
+            }
+            (None, _) => {
+                if l.dims() != [g0.n, g0.c, g0.h, g0.w] {
+                    bail!(
+                        "conv_stack_nhwc: op planned for images {:?}, called with {:?}",
+                        [g0.n, g0.c, g0.h, g0.w],
+                        l.dims()
+                    );
+                }
+                Ok(Src::F32(cpu_f32(s, l, "input")?))
+            }
+            (Some(_), _) => bail!("conv_stack_images: images must be u8"),
+        }
+    }
 }
 
 /// `[0, a, a + b, …]`.
@@ -873,6 +1044,8 @@ struct ConvStack {
     relu: Vec<bool>,
     w_off: Vec<usize>,
     b_off: Vec<usize>,
+    /// Set when the first argument is `u8` images (see [`conv_stack_images`]).
+    images: Option<ImageView>,
     /// The outputs of every layer but the last (the last is the op's result).
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
 }
@@ -891,15 +1064,7 @@ impl CustomOp3 for ConvStack {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let g0 = &self.plans[0].g;
-        if l1.dims() != [g0.n, g0.c, g0.h, g0.w] {
-            bail!(
-                "conv_stack_nhwc: op planned for images {:?}, called with {:?}",
-                [g0.n, g0.c, g0.h, g0.w],
-                l1.dims()
-            );
-        }
-        let x = cpu_f32(s1, l1, "input")?;
+        let x = self.source(s1, l1)?;
         let w = cpu_f32(s2, l2, "weights")?;
         let b = cpu_f32(s3, l3, "biases")?;
         let last = self.plans.len() - 1;
@@ -915,8 +1080,8 @@ impl CustomOp3 for ConvStack {
         let mut saved: Vec<Vec<f32>> = Vec::with_capacity(last);
         let mut out = Vec::new();
         for (l, plan) in self.plans.iter().enumerate() {
-            let input = if l == 0 { x } else { &saved[l - 1] };
-            let y = plan.forward(
+            let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
+            let y = plan.forward_src(
                 input,
                 &w[self.w_off[l]..self.w_off[l + 1]],
                 &b[self.b_off[l]..self.b_off[l + 1]],
@@ -952,34 +1117,45 @@ impl CustomOp3 for ConvStack {
         if saved.len() != last {
             bail!("conv_stack_nhwc: backward before the forward");
         }
-        let (dw, db) = with_bwd_slices(x, w, res, grad, |[x, w, y_last, gr]| {
-            let mut dws: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
-            let mut dbs: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
-            let mut g = gr.to_vec();
-            for l in (0..=last).rev() {
-                let y: &[f32] = if l == last { y_last } else { &saved[l] };
-                // The output gradient with the fused ReLU's mask applied.
-                if self.relu[l] {
-                    for (gi, yi) in g.iter_mut().zip(y) {
-                        *gi = if *yi > 0.0 { *gi } else { 0.0 };
-                    }
-                }
-                let input = if l == 0 { x } else { &saved[l - 1] };
-                let wl = &w[self.w_off[l]..self.w_off[l + 1]];
-                let (dx, dwl, dbl) = self.plans[l].backward(input, wl, &g, l > 0);
-                dws[l] = dwl;
-                dbs[l] = dbl;
-                if let Some(dx) = dx {
-                    g = dx;
+        let grad = grad.contiguous()?;
+        let (xs, xl) = x.storage_and_layout();
+        let (ws, wl) = w.storage_and_layout();
+        let (rs, rl) = res.storage_and_layout();
+        let (gs, gl) = grad.storage_and_layout();
+        let (Storage::Cpu(xs), Storage::Cpu(ws), Storage::Cpu(rs), Storage::Cpu(gs)) =
+            (&*xs, &*ws, &*rs, &*gs)
+        else {
+            bail!("conv_stack_nhwc: backward got a non-CPU tensor");
+        };
+        let (dev, w_shape) = (x.device().clone(), w.shape().clone());
+        let x = self.source(xs, xl)?;
+        let w = cpu_f32(ws, wl, "weights")?;
+        let y_last = cpu_f32(rs, rl, "output")?;
+        let mut g = cpu_f32(gs, gl, "output gradient")?.to_vec();
+        let mut dws: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
+        let mut dbs: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
+        for l in (0..=last).rev() {
+            let y: &[f32] = if l == last { y_last } else { &saved[l] };
+            // The output gradient with the fused ReLU's mask applied.
+            if self.relu[l] {
+                for (gi, yi) in g.iter_mut().zip(y) {
+                    *gi = if *yi > 0.0 { *gi } else { 0.0 };
                 }
             }
-            Ok((dws.concat(), dbs.concat()))
-        })?;
-        let dev = x.device();
+            let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
+            let wl = &w[self.w_off[l]..self.w_off[l + 1]];
+            let (dx, dwl, dbl) = self.plans[l].backward_src(input, wl, &g, l > 0);
+            dws[l] = dwl;
+            dbs[l] = dbl;
+            if let Some(dx) = dx {
+                g = dx;
+            }
+        }
+        let (dw, db) = (dws.concat(), dbs.concat());
         Ok((
             None,
-            Some(Tensor::from_vec(dw, w.shape(), dev)?),
-            Some(Tensor::from_vec(db, b.shape(), dev)?),
+            Some(Tensor::from_vec(dw, w_shape, &dev)?),
+            Some(Tensor::from_vec(db, b.shape(), &dev)?),
         ))
     }
 }
@@ -1220,6 +1396,62 @@ mod tests {
                 assert!(stacked[1].iter().any(|&v| v != 0));
             }
         }
+    }
+
+    #[test]
+    fn a_stack_on_u8_views_is_the_stack_on_their_f32_images_bit_for_bit() {
+        let dev = &Device::Cpu;
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            v.iter().map(|f| f.to_bits()).collect()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let (n, views, groups, c, h) = (3, 2, 3, 4, 64);
+        let len = n * views * groups * c * h * h;
+        let data: Vec<u8> = (0..len).map(|_| rng.random_range(0..=255u8)).collect();
+        let images = Tensor::from_vec(data, (n, views, groups, c, h, h), dev).unwrap();
+        let mut vars = Vec::new();
+        let mut ci = c;
+        for &(o, k) in &[(16usize, 4usize), (32, 3), (32, 3)] {
+            let w =
+                Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev).unwrap();
+            let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
+            vars.push((Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()));
+            ci = o;
+        }
+        let specs = [ConvSpec::new(4), ConvSpec::new(2), ConvSpec::new(1)];
+        let layers: Vec<(&Tensor, &Tensor, ConvSpec)> = vars
+            .iter()
+            .zip(&specs)
+            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), *s))
+            .collect();
+        for portable in [false, true] {
+            set_force_portable(portable);
+            for view in 0..views {
+                let run = |y: Tensor| {
+                    let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+                    let mut out = vec![bits(&y)];
+                    for (w, b) in &vars {
+                        out.push(bits(g.get(w).unwrap()));
+                        out.push(bits(g.get(b).unwrap()));
+                    }
+                    out
+                };
+                let ours = run(conv_stack_images(&images, view, &layers).unwrap());
+                let x = crate::obs::view_images_f32(&images, view).unwrap();
+                let theirs = run(conv_stack_nhwc(&x, &layers).unwrap());
+                for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                    assert!(
+                        a == b,
+                        "view {view}, portable {portable}: tensor {i} differs"
+                    );
+                }
+            }
+            set_force_portable(false);
+        }
+        assert!(conv_stack_images(&images, 2, &layers).is_err());
+        let f = images.to_dtype(DType::F32).unwrap();
+        assert!(conv_stack_images(&f, 0, &layers).is_err());
     }
 
     #[test]
