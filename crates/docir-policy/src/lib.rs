@@ -18,6 +18,7 @@ pub mod eval;
 pub mod limits;
 pub mod metrics;
 pub mod obs;
+pub mod peak;
 pub mod plot;
 pub mod ppo;
 pub mod toy;

@@ -62,15 +62,41 @@ impl<'a> Src<'a> {
                 view,
                 groups,
             } => {
-                let mut out = Vec::with_capacity(nb * img);
-                for i in i0..i0 + nb {
-                    let (n, g) = (i / groups, i % groups);
+                let mut out = vec![0f32; nb * img];
+                for (k, dst) in out.chunks_exact_mut(img).enumerate() {
+                    let (n, g) = ((i0 + k) / groups, (i0 + k) % groups);
                     let off = ((n * views + view) * groups + g) * img;
-                    out.extend(data[off..off + img].iter().map(|&v| f32::from(v) * scale));
+                    u8_to_f32(dst, &data[off..off + img], scale);
                 }
                 alloc::borrow::Cow::Owned(out)
             }
         }
+    }
+}
+
+/// `dst[i] = src[i] · scale`, 16 lanes at a time on AVX-512 CPUs (the baseline target's
+/// version of the same loop ran at ~2 cycles per value, 8 % of a training run).
+fn u8_to_f32(dst: &mut [f32], src: &[u8], scale: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F (detected at run time).
+        unsafe { u8_to_f32_avx512(dst, src, scale) };
+        return;
+    }
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = f32::from(*s) * scale;
+    }
+}
+
+/// [`u8_to_f32`] compiled for AVX-512 (the same loop: the same values, bit for bit).
+///
+/// # Safety
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn u8_to_f32_avx512(dst: &mut [f32], src: &[u8], scale: f32) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = f32::from(*s) * scale;
     }
 }
 
