@@ -101,20 +101,45 @@ fn main() -> Result<()> {
 fn run(spec_path: &Path, workers: usize) -> Result<()> {
     let spec = GridSpec::load(spec_path)?;
     let exe = std::env::current_exe().context("finding this program")?;
-    let bar = ProgressBar::new(spec.jobs().len() as u64);
+    let bar = if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        ProgressBar::new(spec.jobs().len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_style(ProgressStyle::with_template(
         "{elapsed_precise} [{bar:30}] {pos}/{len} jobs  {msg}",
     )?);
+    // Started with nohup or under a scheduler there is no terminal to draw a bar on: a plain
+    // line when a job finishes and every five minutes instead.
+    let plain = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let total = spec.jobs().len();
+    let t0 = std::time::Instant::now();
+    let mut last_line: Option<(usize, std::time::Instant)> = None;
     let report = run_pool(&spec, spec_path, &exe, workers, &mut |p| {
         bar.set_position(p.done as u64);
         let eta = p
             .eta_s
             .map(|s| format!(", ETA {:.1} h", s / 3600.0))
             .unwrap_or_default();
-        bar.set_message(format!(
+        let msg = format!(
             "{} running, {:.0} env steps/s{eta}",
             p.running, p.env_steps_per_s
-        ));
+        );
+        if plain {
+            let due = last_line.is_none_or(|(done, at)| {
+                done != p.done || at.elapsed() >= std::time::Duration::from_secs(300)
+            });
+            if due {
+                eprintln!(
+                    "[{:.0} min] {}/{total} jobs done, {msg}",
+                    t0.elapsed().as_secs_f64() / 60.0,
+                    p.done
+                );
+                last_line = Some((p.done, std::time::Instant::now()));
+            }
+        } else {
+            bar.set_message(msg);
+        }
     })?;
     bar.finish();
     println!(

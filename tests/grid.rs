@@ -29,6 +29,13 @@ fn the_committed_specs_are_the_papers_grid_and_a_smoke_grid() {
     assert_eq!(t.stage_jobs(Stage::Place).len(), 72);
     let s = GridSpec::load(&repo().join("grids/smoke.toml")).unwrap();
     assert_eq!(s.jobs().len(), 3);
+    // The ablation figure: Pick varying (3,2), DOCIR and A/B/C, 3 seeds, in Table 1's run
+    // directories (so DOCIR's runs are the table's).
+    let a = GridSpec::load(&repo().join("grids/ablation.toml")).unwrap();
+    assert_eq!(a.runs().len(), 12);
+    assert!(a.stage_jobs(Stage::Bank).is_empty());
+    let docir = a.runs()[0];
+    assert_eq!(a.run_dir(&docir), t.run_dir(&docir));
 }
 
 /// The smoke spec with its runs under `dir`.

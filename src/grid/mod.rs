@@ -118,6 +118,18 @@ pub struct BankSpec {
     pub source: BankSource,
 }
 
+impl Default for BankSpec {
+    /// What `grids/table1.toml` uses: 500 states from at most 5,000 episodes of the policy
+    /// (a spec without Place runs needs no `[bank]`).
+    fn default() -> Self {
+        Self {
+            states: 500,
+            max_episodes: 5000,
+            source: BankSource::default(),
+        }
+    }
+}
+
 /// PPO settings that differ from the defaults (`docir_policy::ppo::PpoConfig`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -172,6 +184,7 @@ pub struct GridSpec {
     /// Evaluation.
     pub eval: EvalSpec,
     /// Place start states.
+    #[serde(default)]
     pub bank: BankSpec,
     /// Threads (cores) per run.
     pub threads: usize,
