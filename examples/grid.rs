@@ -6,6 +6,7 @@
 //! cargo run --release --example grid -- slurm --spec grids/table1.toml [--submit]
 //! cargo run --release --example grid -- status --spec grids/table1.toml
 //! cargo run --release --example grid -- collect --spec grids/table1.toml
+//! cargo run --release --example grid -- ood --spec grids/table1.toml --cell pick-varying-3c2p
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -79,6 +80,25 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The paper's Table 2: a cell's finished runs on the test episodes in distribution, with
+    /// unseen colours and with distracting obstacles (`<out>/table2.{csv,md}`).
+    Ood {
+        /// The grid spec (TOML).
+        #[arg(long)]
+        spec: PathBuf,
+        /// The cell, e.g. pick-varying-3c2p (the paper's).
+        #[arg(long, default_value = "pick-varying-3c2p")]
+        cell: String,
+        /// The method.
+        #[arg(long, default_value = "docir")]
+        method: String,
+        /// Test episodes per run and variant.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Output folder (default: the spec's `results`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -95,6 +115,13 @@ fn main() -> Result<()> {
         Cmd::Slurm { spec, dir, submit } => slurm(&spec, dir, submit),
         Cmd::Status { spec } => status(&spec),
         Cmd::Collect { spec, out } => collect(&spec, out),
+        Cmd::Ood {
+            spec,
+            cell,
+            method,
+            episodes,
+            out,
+        } => ood(&spec, &cell, &method, episodes, out),
     }
 }
 
@@ -281,6 +308,41 @@ fn collect(spec_path: &Path, out: Option<PathBuf>) -> Result<()> {
         "{{\"rows\": {rows}, \"runs\": {}, \"csv\": {:?}}}",
         spec.runs().len(),
         csv_path.display().to_string()
+    );
+    Ok(())
+}
+
+fn ood(
+    spec_path: &Path,
+    cell: &str,
+    method: &str,
+    episodes: usize,
+    out: Option<PathBuf>,
+) -> Result<()> {
+    use docir::grid::ood::{ood_csv, ood_markdown, ood_rows};
+    let spec = GridSpec::load(spec_path)?;
+    let cell = docir::grid::Cell::parse(cell)?;
+    let method: docir_policy::obs::Method = method
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--method {method:?}: {e}"))?;
+    let out = out.unwrap_or_else(|| spec.results.clone());
+    std::fs::create_dir_all(&out)?;
+    let rows = ood_rows(
+        &spec,
+        cell,
+        method,
+        episodes,
+        &candle_core::Device::Cpu,
+        &mut |l| println!("{l}"),
+    )?;
+    let (csv, md) = (out.join("table2.csv"), out.join("table2.md"));
+    std::fs::write(&csv, ood_csv(&rows))?;
+    std::fs::write(&md, ood_markdown(&rows))?;
+    println!("{} rows -> {}, {}", rows.len(), csv.display(), md.display());
+    println!(
+        "{{\"rows\": {}, \"csv\": {:?}}}",
+        rows.len(),
+        csv.display().to_string()
     );
     Ok(())
 }

@@ -10,6 +10,7 @@
 //! process works in it, so a requeued or restarted job never races an orphaned one.
 
 pub mod exec;
+pub mod ood;
 pub mod pool;
 
 use core::fmt;
@@ -258,6 +259,34 @@ pub fn target_name(t: TargetMode) -> &'static str {
 }
 
 impl Cell {
+    /// The cell named `pick-varying-2c1p` (as [`Cell::dir_name`] writes it).
+    ///
+    /// # Errors
+    /// [`GridError::Invalid`] naming what does not parse.
+    pub fn parse(name: &str) -> Result<Self, GridError> {
+        let bad = || {
+            GridError::Invalid(format!(
+                "cell `{name}`: expected TASK-TARGET-<cubes>c<plates>p, e.g. pick-varying-3c2p"
+            ))
+        };
+        let mut parts = name.split('-');
+        let (Some(task), Some(target), Some(scene), None) =
+            (parts.next(), parts.next(), parts.next(), parts.next())
+        else {
+            return Err(bad());
+        };
+        let (cubes, plates) = scene
+            .strip_suffix('p')
+            .and_then(|s| s.split_once('c'))
+            .ok_or_else(bad)?;
+        Ok(Cell {
+            task: parse_task(task)?,
+            target: parse_target(target)?,
+            cubes: cubes.parse().map_err(|_| bad())?,
+            plates: plates.parse().map_err(|_| bad())?,
+        })
+    }
+
     /// `pick-varying-2c1p`.
     pub fn dir_name(&self) -> String {
         format!(
@@ -1380,6 +1409,27 @@ time = "01:00:00"
             assert!(pick.contains(line), "{line}:\n{pick}");
         }
         assert!(scripts[1].1.contains("#SBATCH --array=0-1"));
+    }
+
+    #[test]
+    fn cells_parse_from_their_directory_names() {
+        for c in smoke().runs().iter().map(RunKey::cell) {
+            assert_eq!(Cell::parse(&c.dir_name()).unwrap(), c);
+        }
+        let c = Cell::parse("place-fixed-5c4p").unwrap();
+        assert_eq!(
+            (c.task, c.target, c.cubes, c.plates),
+            (TaskKind::Place, TargetMode::Fixed, 5, 4)
+        );
+        for bad in [
+            "pick-varying",
+            "pick-varying-3c2",
+            "pick-varying-xc2p",
+            "lift-varying-3c2p",
+            "pick-varying-3c2p-x",
+        ] {
+            assert!(Cell::parse(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]
