@@ -6,6 +6,7 @@ mod config;
 mod convert;
 mod dataset;
 mod error;
+mod fused;
 mod head;
 mod interp;
 mod metrics;

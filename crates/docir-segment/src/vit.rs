@@ -5,10 +5,11 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use candle_core::{IndexOp, Tensor, D};
+use candle_core::{CpuStorage, DType, IndexOp, Storage, Tensor, D};
 
 use crate::config::VitConfig;
 use crate::error::{Result, SegmentError};
+use crate::fused;
 use crate::interp;
 
 /// A name → tensor table in canonical (original DINOv2) names.
@@ -142,14 +143,103 @@ impl Block {
         self.proj.forward(&y)
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, fused: bool) -> Result<Tensor> {
+        if fused {
+            if let Some(y) = self.forward_fused(x)? {
+                return Ok(y);
+            }
+        }
         let a = self.attention(&self.norm1.forward(x)?)?;
         let x = (x + a.broadcast_mul(&self.ls1)?)?;
-        let m = self
-            .fc2
-            .forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
+        let m = self.fc2.forward(&gelu_erf(
+            &self.fc1.forward(&self.norm2.forward(&x)?)?,
+            fused,
+        )?)?;
         Ok((&x + m.broadcast_mul(&self.ls2)?)?)
     }
+
+    /// The whole block in [`fused::block_forward`] when the input and every parameter are
+    /// contiguous f32 on the CPU and no gradient is needed; `None` otherwise.
+    fn forward_fused(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
+            (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
+        else {
+            return Ok(None);
+        };
+        let (b, n, c) = x.dims3()?;
+        let tensors = [
+            x,
+            &self.norm1.w,
+            &self.norm1.b,
+            &self.qkv.w,
+            qkv_b,
+            &self.proj.w,
+            proj_b,
+            &self.ls1,
+            &self.norm2.w,
+            &self.norm2.b,
+            &self.fc1.w,
+            fc1_b,
+            &self.fc2.w,
+            fc2_b,
+            &self.ls2,
+        ];
+        if tensors
+            .iter()
+            .any(|t| t.track_op() || !t.device().is_cpu() || t.dtype() != DType::F32)
+        {
+            return Ok(None);
+        }
+        let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+        let mut s: Vec<&[f32]> = Vec::with_capacity(guards.len());
+        for (storage, layout) in &guards {
+            let (Storage::Cpu(CpuStorage::F32(v)), Some((from, to))) =
+                (&**storage, layout.contiguous_offsets())
+            else {
+                return Ok(None);
+            };
+            match v.get(from..to) {
+                Some(v) => s.push(v),
+                None => return Ok(None),
+            }
+        }
+        let p = fused::BlockParams {
+            norm1_w: s[1],
+            norm1_b: s[2],
+            qkv_w: s[3],
+            qkv_b: s[4],
+            proj_w: s[5],
+            proj_b: s[6],
+            ls1: s[7],
+            norm2_w: s[8],
+            norm2_b: s[9],
+            fc1_w: s[10],
+            fc1_b: s[11],
+            fc2_w: s[12],
+            fc2_b: s[13],
+            ls2: s[14],
+            eps: self.norm1.eps,
+            heads: self.heads,
+        };
+        if self.norm2.eps != self.norm1.eps {
+            return Ok(None);
+        }
+        let out = fused::block_forward(s[0], b, n, c, &p)?;
+        drop(guards);
+        Ok(Some(Tensor::from_vec(out, (b, n, c), x.device())?))
+    }
+}
+
+/// The erf GELU: [`fused::GeluErf`] (one vectorised pass) for contiguous f32 CPU tensors that
+/// need no gradient when `fast`, candle's `gelu_erf` otherwise.
+fn gelu_erf(x: &Tensor, fast: bool) -> Result<Tensor> {
+    Ok(
+        if fast && !x.track_op() && x.device().is_cpu() && x.dtype() == DType::F32 {
+            x.contiguous()?.apply_op1_no_bwd(&fused::GeluErf)?
+        } else {
+            x.gelu_erf()?
+        },
+    )
 }
 
 /// The DINOv2 vision transformer: patch embedding, class token, interpolated position
@@ -164,6 +254,7 @@ pub struct Vit {
     blocks: Vec<Block>,
     norm: Norm,
     pos_cache: Mutex<Vec<((usize, usize), Tensor)>>,
+    fused: bool,
 }
 
 impl Vit {
@@ -189,7 +280,18 @@ impl Vit {
             blocks,
             norm: Norm::new(map, "norm", d, cfg.layer_norm_eps)?,
             pos_cache: Mutex::new(Vec::new()),
+            fused: true,
         })
+    }
+
+    /// Whether inference on the CPU takes the fused kernels of [`crate::vit`] (layer norm,
+    /// attention, GELU; the default) or candle's own ops, which are always used on other
+    /// devices and whenever a gradient is needed. For comparisons and benchmarks: both give
+    /// the same outputs to float precision.
+    #[must_use]
+    pub fn with_fused_kernels(mut self, on: bool) -> Self {
+        self.fused = on;
+        self
     }
 
     /// The configuration.
@@ -289,7 +391,7 @@ impl Vit {
         let mut x = tokens.clone();
         let mut taken = Vec::new();
         for i in from..to.min(self.blocks.len()) {
-            x = self.blocks[i].forward(&x)?;
+            x = self.blocks[i].forward(&x, self.fused)?;
             if take.contains(&i) {
                 taken.push((i, x.clone()));
             }
@@ -340,5 +442,208 @@ impl Vit {
     /// Number of blocks.
     pub fn depth(&self) -> usize {
         self.blocks.len()
+    }
+}
+
+#[cfg(test)]
+mod fused_tests {
+    //! The fused CPU kernels against candle's ops (the implementation before them) on random
+    //! inputs.
+    use candle_core::{Device, Tensor};
+
+    use super::*;
+    use crate::fused::test_access as k;
+    use crate::weights;
+
+    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+        let a = a
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .unwrap_or_default();
+        let b = b
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .unwrap_or_default();
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-30);
+        a.iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+            / scale
+    }
+
+    fn randn(shape: &[usize], std: f32, seed: u64) -> Tensor {
+        let n: usize = shape.iter().product();
+        // A small LCG + Box-Muller: deterministic without touching candle's global RNG.
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let mut next = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f64 + 0.5) / (1u64 << 24) as f64
+        };
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                let (u1, u2) = (next(), next());
+                ((-2.0 * u1.ln()).sqrt() * (core::f64::consts::TAU * u2).cos()) as f32 * std
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn erf_is_float_accurate() {
+        let mut worst = 0f64;
+        for i in -100_000..=100_000 {
+            let x = (i as f64 * 6e-5) as f32;
+            let e = (k::erf(x) as f64 - candle_core::cpu::erf::erf_f64(x as f64)).abs();
+            worst = worst.max(e);
+        }
+        // A few float ulps of 1 (measured 4.4e-7 at the most).
+        assert!(worst < 5e-7, "max |erf error| {worst}");
+        assert!((k::erf(10.0) - 1.0).abs() < 2e-7);
+        assert!((k::erf(-10.0) + 1.0).abs() < 2e-7);
+    }
+
+    #[test]
+    fn exp_is_float_accurate() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = (-(i as f64) * 4e-4) as f32;
+            let r = (x as f64).exp();
+            let e = ((k::exp_neg(x) as f64 - r) / r).abs();
+            worst = worst.max(e);
+        }
+        assert!(worst < 5e-7, "max relative exp error {worst}");
+        assert!(k::exp_neg(-200.0) < 2e-38);
+        assert_eq!(k::exp_neg(0.0), 1.0);
+    }
+
+    #[test]
+    fn gelu_op_matches_candle() {
+        let x = randn(&[37, 129], 3.0, 1);
+        let fast = gelu_erf(&x, true).unwrap();
+        let slow = x.gelu_erf().unwrap();
+        assert!(max_rel(&fast, &slow) < 1e-6);
+        // Elementwise: absolute error at float precision even where GELU is tiny.
+        let d = (fast - slow).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
+    }
+
+    #[test]
+    fn layer_norm_matches_candle() {
+        let (rows, c) = (23, 384);
+        let x = (randn(&[rows, c], 2.0, 2) + 0.7).unwrap();
+        let w = randn(&[c], 1.0, 3);
+        let b = randn(&[c], 1.0, 4);
+        let want = candle_nn::ops::layer_norm(&x, &w, &b, 1e-6).unwrap();
+        let mut got = vec![0f32; rows * c];
+        k::layer_norm_rows(
+            &mut got,
+            &x.flatten_all().unwrap().to_vec1().unwrap(),
+            &w.to_vec1::<f32>().unwrap(),
+            &b.to_vec1::<f32>().unwrap(),
+            1e-6,
+        );
+        let got = Tensor::from_vec(got, (rows, c), &Device::Cpu).unwrap();
+        assert!(max_rel(&got, &want) < 1e-5);
+    }
+
+    #[test]
+    fn softmax_matches_candle() {
+        let (rows, n) = (19, 257);
+        let x = randn(&[rows, n], 4.0, 5);
+        let want = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        let mut got = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        k::softmax_rows(&mut got, n);
+        let got = Tensor::from_vec(got, (rows, n), &Device::Cpu).unwrap();
+        assert!(max_rel(&got, &want) < 1e-5);
+    }
+
+    #[test]
+    fn attention_matches_candle() {
+        let (b, n, heads, hd) = (2, 37, 6, 64);
+        let c = heads * hd;
+        let qkv = randn(&[b, n, 3 * c], 1.5, 6);
+        // The candle formulation of `Block::attention` before the projection.
+        let t = qkv
+            .reshape((b, n, 3, heads, hd))
+            .unwrap()
+            .permute((2, 0, 3, 1, 4))
+            .unwrap();
+        let scale = 1.0 / (hd as f64).sqrt();
+        let q = (t.i(0).unwrap().contiguous().unwrap() * scale).unwrap();
+        let kk = t.i(1).unwrap().contiguous().unwrap();
+        let v = t.i(2).unwrap().contiguous().unwrap();
+        let att = softmax_last(&q.matmul(&kk.t().unwrap()).unwrap()).unwrap();
+        let want = att
+            .matmul(&v)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, n, c))
+            .unwrap();
+        let mut got = vec![0f32; b * n * c];
+        k::attention(
+            &mut got,
+            &qkv.flatten_all().unwrap().to_vec1().unwrap(),
+            b,
+            n,
+            c,
+            heads,
+        )
+        .unwrap();
+        let got = Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap();
+        assert!(max_rel(&got, &want) < 1e-5);
+    }
+
+    fn randomised_params(cfg: &VitConfig) -> TensorMap {
+        // The initialiser's layer norms are identities and its biases zero: randomise them
+        // all so every term of the block is exercised.
+        let mut map = weights::init_params(&weights::backbone_specs(cfg), 7, &Device::Cpu).unwrap();
+        for (i, (_, t)) in map.iter_mut().enumerate() {
+            let r = randn(t.dims(), 0.05, 100 + i as u64);
+            *t = (&*t + r).unwrap();
+        }
+        map
+    }
+
+    #[test]
+    fn fused_vit_matches_candle_ops() {
+        // ViT-S/14 shapes on a small non-square input, batch 2.
+        let cfg = VitConfig::vit_small_14();
+        let map = randomised_params(&cfg);
+        let fast = Vit::new(&cfg, &map).unwrap();
+        let slow = Vit::new(&cfg, &map).unwrap().with_fused_kernels(false);
+        let x = randn(&[2, 3, 56, 70], 1.0, 9);
+        let layers = [3, cfg.depth - 1];
+        let a = fast.features(&x, &layers).unwrap();
+        let b = slow.features(&x, &layers).unwrap();
+        for (a, b) in a.iter().zip(&b) {
+            let e = max_rel(a, b);
+            assert!(e < 1e-5, "relative difference {e}");
+        }
+    }
+
+    #[test]
+    fn gradients_take_candle_ops() {
+        // A trained block's parameters are variables: the fused path must step aside.
+        let cfg = VitConfig::deploy_small();
+        let map = randomised_params(&cfg);
+        let mut vars = map.clone();
+        let qkv = candle_core::Var::from_tensor(&map["blocks.0.attn.qkv.weight"]).unwrap();
+        vars.insert("blocks.0.attn.qkv.weight".into(), qkv.as_tensor().clone());
+        let vit = Vit::new(&cfg, &vars).unwrap();
+        let x = randn(&[1, 3, 32, 32], 1.0, 11);
+        let f = vit.features(&x, &[cfg.depth - 1]).unwrap();
+        let g = f[0].sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(qkv.as_tensor()).is_some());
+        let plain = Vit::new(&cfg, &map)
+            .unwrap()
+            .features(&x, &[cfg.depth - 1])
+            .unwrap();
+        assert!(max_rel(&f[0], &plain[0]) < 1e-5);
     }
 }

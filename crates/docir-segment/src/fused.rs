@@ -1,0 +1,537 @@
+//! Fused CPU inference kernels for the ViT blocks (f32, no gradient).
+//!
+//! candle's ops make every step its own pass over memory with its own allocation: the bias
+//! add, layer scale and residual after each product, a contiguous copy for each of q, k and v
+//! and for the attention output, the scale, the softmax, and an erf GELU computed one value
+//! at a time. Here a whole block runs on flat slices:
+//! - layer norm: one row at a time, mean and variance in two passes over the row (in cache);
+//! - products: `gemm` (the crate candle calls) straight on strided views: the weight's
+//!   transpose, q, k and v read in place inside the qkv output, the bias written into the
+//!   destination first so the product adds onto it;
+//! - attention: per (image, head) `S = scale · Q Kᵀ`, a row softmax with a vectorised `exp`,
+//!   `S V`, heads in parallel;
+//! - GELU (erf, a rational approximation accurate to float precision), layer scale and
+//!   residual in one pass each.
+//!
+//! The element-wise loops are written so that LLVM vectorises them; on CPUs with AVX-512F
+//! (detected at run time) they are compiled for it as well.
+// Only the `gemm` calls are unsafe: [`matmul`] checks every extent against its slices first.
+#![allow(unsafe_code)]
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Whether the CPU has AVX-512F (checked once, at run time).
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::OnceLock;
+        static HAS: OnceLock<bool> = OnceLock::new();
+        *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Runs `$body` (an expression over locals) compiled for AVX-512F when the CPU has it and for
+/// the baseline target otherwise: the same source, so the same results.
+macro_rules! dispatch {
+    (fn $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn generic($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn wide($($arg: $ty),*) {
+                    generic($($arg),*)
+                }
+                if has_avx512() {
+                    // SAFETY: the CPU has AVX-512F (detected at run time).
+                    unsafe { wide($($arg),*) };
+                    return;
+                }
+            }
+            generic($($arg),*)
+        }
+    };
+}
+
+// ---------------------------------------------------------------------------------------------
+// Scalar building blocks (written per lane; the callers' loops vectorise them).
+
+/// `erf(x)` to float precision (a rational approximation on `[-4, 4]`, ±1 outside; absolute
+/// error below 5e-7, a few ulps of 1: see the tests).
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = x2 * -2.726_142_3e-10 + 2.770_681_4e-8;
+    p = x2 * p + -2.101_024e-6;
+    p = x2 * p + -5.692_506_4e-5;
+    p = x2 * p + -7.349_906_3e-4;
+    p = x2 * p + -2.954_600_1e-3;
+    p = x2 * p + -1.609_603_3e-2;
+    let mut q = x2 * -1.456_607_2e-5 + -2.133_740_6e-4;
+    q = x2 * q + -1.682_827e-3;
+    q = x2 * q + -7.373_329e-3;
+    q = x2 * q + -1.426_474e-2;
+    x * p / q
+}
+
+/// The erf GELU, `x/2 · (1 + erf(x/√2))`.
+#[inline(always)]
+fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * core::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// `exp(x)` for `x ≤ 0` (softmax after subtracting the row maximum): relative error ~2e-7;
+/// inputs below -87 give `exp(-87)` (1.6e-38, nothing next to the row maximum's 1).
+#[inline(always)]
+fn exp_neg(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    // Round to nearest by adding and subtracting 1.5·2^23 (vectorises on every target,
+    // unlike `round`, which is a library call without SSE4.1).
+    let n = (x * core::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // Cody-Waite: ln 2 in two parts so that n · ln2_hi is exact.
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let mut p = r * 1.987_569_1e-4 + 1.398_199_9e-3;
+    p = r * p + 8.333_452e-3;
+    p = r * p + 4.166_579_6e-2;
+    p = r * p + 0.166_666_66;
+    p = r * p + 0.5;
+    let e = r * r * p + r + 1.0;
+    // 2^n: n is in [-126, 0], so the biased exponent stays in range.
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Vectorised passes.
+
+const LANES: usize = 16;
+
+/// Sum of a slice, 16 partial sums (vectorised).
+#[inline(always)]
+fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += *v;
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for v in chunks.remainder() {
+        s += *v;
+    }
+    s
+}
+
+/// Maximum of a non-empty slice (vectorised).
+#[inline(always)]
+fn max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut chunks = x.chunks_exact(LANES);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a = a.max(*v);
+        }
+    }
+    let mut m = acc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for v in chunks.remainder() {
+        m = m.max(*v);
+    }
+    m
+}
+
+dispatch! {
+    fn gelu_in_place(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = gelu(*v);
+        }
+    }
+}
+
+dispatch! {
+    fn gelu_into(dst: &mut [f32], src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = gelu(*s);
+        }
+    }
+}
+
+dispatch! {
+    fn layer_norm_rows(dst: &mut [f32], src: &[f32], w: &[f32], b: &[f32], eps: f32) {
+        let c = w.len();
+        if c == 0 {
+            return;
+        }
+        for (d, s) in dst.chunks_exact_mut(c).zip(src.chunks_exact(c)) {
+            let mean = sum(s) / c as f32;
+            let mut acc = [0f32; LANES];
+            let mut chunks = s.chunks_exact(LANES);
+            for ch in &mut chunks {
+                for (a, v) in acc.iter_mut().zip(ch) {
+                    let t = *v - mean;
+                    *a += t * t;
+                }
+            }
+            let mut var: f32 = acc.iter().sum();
+            for v in chunks.remainder() {
+                let t = *v - mean;
+                var += t * t;
+            }
+            let inv = 1.0 / (var / c as f32 + eps).sqrt();
+            for (((o, v), w), b) in d.iter_mut().zip(s).zip(w).zip(b) {
+                *o = (*v - mean) * inv * *w + *b;
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn softmax_rows(x: &mut [f32], n: usize) {
+        if n == 0 {
+            return;
+        }
+        for row in x.chunks_exact_mut(n) {
+            let m = max(row);
+            for v in row.iter_mut() {
+                *v = exp_neg(*v - m);
+            }
+            let inv = 1.0 / sum(row);
+            for v in row.iter_mut() {
+                *v *= inv;
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn residual_rows(x: &mut [f32], y: &[f32], bias: &[f32], scale: &[f32]) {
+        // x += scale · (y + bias), row by row.
+        let c = bias.len();
+        if c == 0 {
+            return;
+        }
+        for (xr, yr) in x.chunks_exact_mut(c).zip(y.chunks_exact(c)) {
+            for (((xv, yv), b), s) in xr.iter_mut().zip(yr).zip(bias).zip(scale) {
+                *xv += (*yv + *b) * *s;
+            }
+        }
+    }
+}
+
+fn fill_rows(dst: &mut [f32], row: &[f32]) {
+    if row.is_empty() {
+        return;
+    }
+    for d in dst.chunks_exact_mut(row.len()) {
+        d.copy_from_slice(row);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Products.
+
+/// A matrix inside a slice: element `(i, j)` at `rs · i + cs · j`.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+/// The error of a kernel called with inconsistent extents (a bug, reported, never UB).
+fn extent_error(what: &str) -> candle_core::Error {
+    candle_core::Error::Msg(format!("fused ViT kernel: {what} out of bounds"))
+}
+
+/// `dst[m × n] (row stride dst_rs) = (acc ? dst : 0) + scale · a[m × k] · b[k × n]`.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    dst: &mut [f32],
+    dst_rs: usize,
+    acc: bool,
+    a: Mat<'_>,
+    b: Mat<'_>,
+    (m, n, k): (usize, usize, usize),
+    scale: f32,
+    par: Parallelism,
+) -> candle_core::Result<()> {
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let last = |rows: usize, rs: usize, cols: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    if dst.len() <= last(m, dst_rs, n, 1) || dst_rs < n {
+        return Err(extent_error("destination"));
+    }
+    if k > 0 && (a.data.len() <= last(m, a.rs, k, a.cs) || b.data.len() <= last(k, b.rs, n, b.cs)) {
+        return Err(extent_error("operand"));
+    }
+    // SAFETY: every element read or written is inside its slice (checked above: the largest
+    // offsets `(rows-1)·rs + (cols-1)·cs` are below the lengths, strides are non-negative);
+    // `dst` is an exclusive borrow, so it overlaps neither operand, and `dst_rs ≥ n` keeps
+    // its rows apart. All strides fit `isize` because they index allocations.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            acc,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            scale,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+    Ok(())
+}
+
+fn parallelism() -> Parallelism {
+    match candle_core::utils::get_num_threads() {
+        0 | 1 => Parallelism::None,
+        t => Parallelism::Rayon(t),
+    }
+}
+
+/// `x[rows × in] · wᵀ (+ bias)` for a PyTorch-layout weight `w[out × in]`, into `dst[rows × out]`.
+fn linear(
+    dst: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    inp: usize,
+) -> candle_core::Result<()> {
+    let out = w.len().checked_div(inp).unwrap_or(0);
+    let rows = dst.len().checked_div(out).unwrap_or(0);
+    if let Some(b) = bias {
+        fill_rows(dst, b);
+    }
+    matmul(
+        dst,
+        out,
+        bias.is_some(),
+        Mat {
+            data: x,
+            rs: inp,
+            cs: 1,
+        },
+        Mat {
+            data: w,
+            rs: 1,
+            cs: inp,
+        },
+        (rows, out, inp),
+        1.0,
+        parallelism(),
+    )
+}
+
+/// Multi-head self-attention of a `qkv[b·n × 3c]` buffer (q, k, v of each head side by side,
+/// as the qkv projection writes them) into `out[b·n × c]`, heads before projection.
+fn attention(
+    out: &mut [f32],
+    qkv: &[f32],
+    b: usize,
+    n: usize,
+    c: usize,
+    heads: usize,
+) -> candle_core::Result<()> {
+    if heads == 0 || n == 0 || c == 0 {
+        return Ok(());
+    }
+    let hd = c / heads;
+    let scale = 1.0 / (hd as f32).sqrt();
+    let per: Vec<candle_core::Result<Vec<f32>>> = (0..b * heads)
+        .into_par_iter()
+        .map(|job| {
+            let (img, h) = (job / heads, job % heads);
+            let base = img * n * 3 * c + h * hd;
+            let q = qkv.get(base..).ok_or_else(|| extent_error("q"))?;
+            let k = qkv.get(base + c..).ok_or_else(|| extent_error("k"))?;
+            let v = qkv.get(base + 2 * c..).ok_or_else(|| extent_error("v"))?;
+            let mut s = vec![0f32; n * n];
+            matmul(
+                &mut s,
+                n,
+                false,
+                Mat {
+                    data: q,
+                    rs: 3 * c,
+                    cs: 1,
+                },
+                Mat {
+                    data: k,
+                    rs: 1,
+                    cs: 3 * c,
+                },
+                (n, n, hd),
+                scale,
+                Parallelism::None,
+            )?;
+            softmax_rows(&mut s, n);
+            let mut o = vec![0f32; n * hd];
+            matmul(
+                &mut o,
+                hd,
+                false,
+                Mat {
+                    data: &s,
+                    rs: n,
+                    cs: 1,
+                },
+                Mat {
+                    data: v,
+                    rs: 3 * c,
+                    cs: 1,
+                },
+                (n, hd, n),
+                1.0,
+                Parallelism::None,
+            )?;
+            Ok(o)
+        })
+        .collect();
+    for (job, o) in per.into_iter().enumerate() {
+        let o = o?;
+        let (img, h) = (job / heads, job % heads);
+        for (t, row) in o.chunks_exact(hd).enumerate() {
+            let at = (img * n + t) * c + h * hd;
+            out[at..at + hd].copy_from_slice(row);
+        }
+    }
+    Ok(())
+}
+
+/// One pre-norm block's parameters as flat slices (PyTorch layouts).
+pub(crate) struct BlockParams<'a> {
+    pub norm1_w: &'a [f32],
+    pub norm1_b: &'a [f32],
+    pub qkv_w: &'a [f32],
+    pub qkv_b: &'a [f32],
+    pub proj_w: &'a [f32],
+    pub proj_b: &'a [f32],
+    pub ls1: &'a [f32],
+    pub norm2_w: &'a [f32],
+    pub norm2_b: &'a [f32],
+    pub fc1_w: &'a [f32],
+    pub fc1_b: &'a [f32],
+    pub fc2_w: &'a [f32],
+    pub fc2_b: &'a [f32],
+    pub ls2: &'a [f32],
+    pub eps: f32,
+    pub heads: usize,
+}
+
+/// A DINOv2 block on `x[b × n × c]`: `x + ls1·attn(norm1 x)`, then `+ ls2·mlp(norm2 ·)`.
+pub(crate) fn block_forward(
+    x: &[f32],
+    b: usize,
+    n: usize,
+    c: usize,
+    p: &BlockParams<'_>,
+) -> candle_core::Result<Vec<f32>> {
+    let rows = b * n;
+    let hidden = p.fc1_b.len();
+    let shapes_ok = x.len() == rows * c
+        && [
+            p.norm1_w, p.norm1_b, p.proj_b, p.ls1, p.norm2_w, p.norm2_b, p.fc2_b, p.ls2,
+        ]
+        .iter()
+        .all(|s| s.len() == c)
+        && p.qkv_w.len() == 3 * c * c
+        && p.qkv_b.len() == 3 * c
+        && p.proj_w.len() == c * c
+        && p.fc1_w.len() == hidden * c
+        && p.fc2_w.len() == c * hidden
+        && p.heads > 0
+        && c.is_multiple_of(p.heads);
+    if !shapes_ok {
+        return Err(extent_error("block parameters"));
+    }
+    let mut y = vec![0f32; rows * c];
+    layer_norm_rows(&mut y, x, p.norm1_w, p.norm1_b, p.eps);
+    let mut qkv = vec![0f32; rows * 3 * c];
+    linear(&mut qkv, &y, p.qkv_w, Some(p.qkv_b), c)?;
+    attention(&mut y, &qkv, b, n, c, p.heads)?;
+    drop(qkv);
+    let mut proj = vec![0f32; rows * c];
+    linear(&mut proj, &y, p.proj_w, None, c)?;
+    let mut x1 = x.to_vec();
+    residual_rows(&mut x1, &proj, p.proj_b, p.ls1);
+    layer_norm_rows(&mut y, &x1, p.norm2_w, p.norm2_b, p.eps);
+    let mut h = vec![0f32; rows * hidden];
+    linear(&mut h, &y, p.fc1_w, Some(p.fc1_b), c)?;
+    gelu_in_place(&mut h);
+    linear(&mut proj, &h, p.fc2_w, None, hidden)?;
+    residual_rows(&mut x1, &proj, p.fc2_b, p.ls2);
+    Ok(x1)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The GELU as a candle op (CPU f32; the caller falls back to candle's own op elsewhere).
+
+/// The erf GELU in one vectorised pass ([`gelu`]); CPU, f32 only.
+pub(crate) struct GeluErf;
+
+impl CustomOp1 for GeluErf {
+    fn name(&self) -> &'static str {
+        "docir-gelu-erf"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(v) = s else {
+            candle_core::bail!("docir-gelu-erf: f32 only, got {:?}", s.dtype());
+        };
+        let Some((a, e)) = l.contiguous_offsets() else {
+            candle_core::bail!("docir-gelu-erf: contiguous input only");
+        };
+        let src = v.get(a..e).ok_or_else(|| extent_error("gelu input"))?;
+        let mut out = vec![0f32; src.len()];
+        gelu_into(&mut out, src);
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod test_access {
+    //! The private kernels, for the tests in `vit.rs`.
+    pub(crate) fn erf(x: f32) -> f32 {
+        super::erf(x)
+    }
+    pub(crate) fn exp_neg(x: f32) -> f32 {
+        super::exp_neg(x)
+    }
+    pub(crate) fn layer_norm_rows(dst: &mut [f32], src: &[f32], w: &[f32], b: &[f32], eps: f32) {
+        super::layer_norm_rows(dst, src, w, b, eps)
+    }
+    pub(crate) fn softmax_rows(x: &mut [f32], n: usize) {
+        super::softmax_rows(x, n)
+    }
+    pub(crate) fn attention(
+        out: &mut [f32],
+        qkv: &[f32],
+        b: usize,
+        n: usize,
+        c: usize,
+        heads: usize,
+    ) -> candle_core::Result<()> {
+        super::attention(out, qkv, b, n, c, heads)
+    }
+}
