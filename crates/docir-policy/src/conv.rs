@@ -188,11 +188,7 @@ impl Geom {
     }
     /// Images per chunk.
     fn chunk(&self) -> usize {
-        let target = std::env::var("DOCIR_COLS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(COLS_TARGET);
-        (target / (self.p() * self.k()).max(1)).clamp(1, self.n.max(1))
+        (COLS_TARGET / (self.p() * self.k()).max(1)).clamp(1, self.n.max(1))
     }
     fn n_chunks(&self) -> usize {
         self.n.div_ceil(self.chunk())

@@ -7,7 +7,8 @@
 // The vector loops are intrinsics behind run-time feature detection.
 #![allow(unsafe_code)]
 
-use std::time::{Duration, Instant};
+use core::time::Duration;
+use std::time::Instant;
 
 /// What [`fma_peak`] measured.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -30,11 +31,8 @@ mod x86 {
     use super::ACC;
 
     /// `iters` rounds of `ACC` 16-lane FMAs; returns a value that depends on all of them.
-    ///
-    /// # Safety
-    /// The CPU has AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn loop512(iters: u64, seed: f32) -> f32 {
+    pub(super) fn loop512(iters: u64, seed: f32) -> f32 {
         let a = _mm512_set1_ps(0.999_999);
         let b = _mm512_set1_ps(1e-7);
         let mut acc = [_mm512_set1_ps(seed); ACC];
@@ -51,11 +49,8 @@ mod x86 {
     }
 
     /// As [`loop512`] with 8-lane AVX2 FMAs.
-    ///
-    /// # Safety
-    /// The CPU has AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn loop256(iters: u64, seed: f32) -> f32 {
+    pub(super) fn loop256(iters: u64, seed: f32) -> f32 {
         let a = _mm256_set1_ps(0.999_999);
         let b = _mm256_set1_ps(1e-7);
         let mut acc = [_mm256_set1_ps(seed); ACC];
@@ -68,9 +63,9 @@ mod x86 {
         for x in acc {
             s = _mm256_add_ps(s, x);
         }
-        let mut out = [0f32; 8];
-        _mm256_storeu_ps(out.as_mut_ptr(), s);
-        out.iter().sum()
+        let q = _mm_add_ps(_mm256_extractf128_ps::<1>(s), _mm256_castps256_ps128(s));
+        let q = _mm_hadd_ps(q, q);
+        _mm_cvtss_f32(_mm_hadd_ps(q, q))
     }
 }
 
@@ -92,11 +87,12 @@ fn lanes() -> usize {
 fn fma_rounds(lanes: usize, iters: u64, seed: f32) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
-        // SAFETY: `lanes` came from `lanes()`, which detected the features each loop needs.
         if lanes == 16 {
+            // SAFETY: `lanes` came from `lanes()`, which detected AVX-512F for 16.
             return unsafe { x86::loop512(iters, seed) };
         }
         if lanes == 8 {
+            // SAFETY: `lanes` came from `lanes()`, which detected AVX2 and FMA for 8.
             return unsafe { x86::loop256(iters, seed) };
         }
     }

@@ -78,9 +78,8 @@ impl<'a> Src<'a> {
 /// version of the same loop ran at ~2 cycles per value, 8 % of a training run).
 fn u8_to_f32(dst: &mut [f32], src: &[u8], scale: f32) {
     #[cfg(target_arch = "x86_64")]
-    if has_avx512() {
-        // SAFETY: the CPU has AVX-512F (detected at run time).
-        unsafe { u8_to_f32_avx512(dst, src, scale) };
+    if let Some(cpu) = Avx512::detect() {
+        u8_to_f32_avx512(cpu, dst, src, scale);
         return;
     }
     for (d, s) in dst.iter_mut().zip(src) {
@@ -89,15 +88,16 @@ fn u8_to_f32(dst: &mut [f32], src: &[u8], scale: f32) {
 }
 
 /// [`u8_to_f32`] compiled for AVX-512 (the same loop: the same values, bit for bit).
-///
-/// # Safety
-/// The CPU has AVX-512F.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn u8_to_f32_avx512(dst: &mut [f32], src: &[u8], scale: f32) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d = f32::from(*s) * scale;
+fn u8_to_f32_avx512(_cpu: Avx512, dst: &mut [f32], src: &[u8], scale: f32) {
+    #[target_feature(enable = "avx512f")]
+    fn convert(dst: &mut [f32], src: &[u8], scale: f32) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = f32::from(*s) * scale;
+        }
     }
+    // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
+    unsafe { convert(dst, src, scale) }
 }
 
 /// Floats per vector of the kernel.
@@ -194,10 +194,12 @@ mod avx512 {
         let ar: [*const f32; R] = core::array::from_fn(|r| a.wrapping_add(rows[r]));
         let mut bp = b;
         for &s in steps {
-            // SAFETY (all loads): in bounds by the function's contract.
-            let bv: [__m512; V] =
-                core::array::from_fn(|v| unsafe { _mm512_loadu_ps(bp.add(v * LANES)) });
+            let bv: [__m512; V] = core::array::from_fn(|v| {
+                // SAFETY: b + t·b_stride + 16v .. +16 is in bounds by the function's contract.
+                unsafe { _mm512_loadu_ps(bp.add(v * LANES)) }
+            });
             for r in 0..R {
+                // SAFETY: a + rows[r] + steps[t] is in bounds by the function's contract.
                 let x = unsafe { _mm512_set1_ps(*ar[r].add(s)) };
                 for v in 0..V {
                     acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
@@ -228,16 +230,29 @@ mod avx512 {
     }
 }
 
+/// Proof that this CPU has AVX-512F: only [`Avx512::detect`] makes one (the field is
+/// private), so no call site reaches the AVX-512 kernels without run-time detection having
+/// succeeded first. Copying it around is fine: the CPU does not change.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Avx512(());
+
+impl Avx512 {
+    /// `Some` when the CPU has AVX-512F.
+    pub fn detect() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512f").then_some(Avx512(()))
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            None
+        }
+    }
+}
+
 /// Whether the AVX-512 kernel runs on this CPU.
 pub fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    Avx512::detect().is_some()
 }
 
 /// Where [`tiles`] writes: `len` floats at `ptr`, exclusively borrowed for `'a`. Built from
@@ -296,7 +311,7 @@ fn tiles(
     mut out: OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
-    fast: bool,
+    fast: Option<Avx512>,
 ) {
     assert_eq!(
         rows_a.len(),
@@ -357,7 +372,7 @@ fn group<const R: usize, const V: usize>(
     out: &mut OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
-    fast: bool,
+    fast: Option<Avx512>,
 ) {
     let col = v0 * LANES;
     // Steps in chunks whose rows of `b` (16 KiB) stay in L1 while every row tile passes over
@@ -398,7 +413,7 @@ fn tile_rows_pass<const R: usize, const V: usize>(
     rows_out: &[usize],
     col: usize,
     epi: Epilogue<'_>,
-    fast: bool,
+    fast: Option<Avx512>,
 ) {
     for (ta, to) in rows_a.chunks(R).zip(rows_out.chunks(R)) {
         let nr = ta.len();
@@ -406,8 +421,8 @@ fn tile_rows_pass<const R: usize, const V: usize>(
         let ra: [usize; R] = core::array::from_fn(|r| ta[r.min(nr - 1)]);
         let ro: [usize; R] = core::array::from_fn(|r| to[r.min(nr - 1)] + col);
         #[cfg(target_arch = "x86_64")]
-        if fast {
-            // SAFETY: `fast` is only set when AVX-512F is present ([`has_avx512`]); `tiles`
+        if fast.is_some() {
+            // SAFETY: `fast` holds an [`Avx512`], which only run-time detection makes; `tiles`
             // checked that every a/b/out offset the kernel forms is inside its slice (`b`
             // here starts at step t0 and column `col`: (T-1-t0)·b_stride + 16V ≤ b.len());
             // `out` is an exclusive borrow; where it is not yet initialised the kernel's
@@ -441,11 +456,17 @@ struct Plan {
     taps: Vec<usize>,
     /// Offset of each output position's window corner within one image.
     corners: Vec<usize>,
-    fast: bool,
+    fast: Option<Avx512>,
 }
 
 impl Plan {
-    fn new(x: &[usize], input: ActLayout, w: &[usize], spec: ConvSpec, fast: bool) -> Result<Self> {
+    fn new(
+        x: &[usize],
+        input: ActLayout,
+        w: &[usize],
+        spec: ConvSpec,
+        fast: Option<Avx512>,
+    ) -> Result<Self> {
         let nchw = match (input, x) {
             (ActLayout::Nchw, _) => x.to_vec(),
             (ActLayout::Nhwc, &[n, h, wd, c]) => vec![n, c, h, wd],
@@ -580,7 +601,7 @@ impl Plan {
                 self.fast,
             );
         };
-        if !self.fast {
+        if self.fast.is_none() {
             let mut out = vec![0f32; len];
             out.par_chunks_mut(block_len)
                 .enumerate()
@@ -748,7 +769,7 @@ pub fn conv2d_nhwc(
 ) -> Result<Tensor> {
     let (o, _, _, _) = w.dims4()?;
     let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
-    let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
+    let fast = Avx512::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
     let plan = if cpu_f32 && spec.padding == 0 {
         Some(Plan::new(x.dims(), layout, w.dims(), spec, fast)?)
     } else {
@@ -969,7 +990,7 @@ impl ConvStack {
         {
             return Ok(None);
         }
-        let fast = has_avx512() && !FORCE_PORTABLE.with(|f| f.get());
+        let fast = Avx512::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
         let mut plans = Vec::with_capacity(layers.len());
         let mut dims = dims.to_vec();
         let mut layout = ActLayout::Nchw;
