@@ -94,9 +94,11 @@ fn gelu(x: f32) -> f32 {
 #[inline(always)]
 fn exp_neg(x: f32) -> f32 {
     let x = x.max(-87.0);
-    // Round to nearest by adding and subtracting 1.5·2^23 (vectorises on every target,
-    // unlike `round`, which is a library call without SSE4.1).
-    let n = (x * core::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // Round to nearest by adding 1.5·2^23: `t`'s low mantissa bits then hold `n` (two's
+    // complement), which gives 2^n by integer arithmetic: no float-to-int conversion, which
+    // the compiler would not vectorise (it saturates and checks for NaN).
+    let t = x * core::f32::consts::LOG2_E + 12_582_912.0;
+    let n = t - 12_582_912.0;
     // Cody-Waite: ln 2 in two parts so that n · ln2_hi is exact.
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let mut p = r * 1.987_569_1e-4 + 1.398_199_9e-3;
@@ -105,8 +107,8 @@ fn exp_neg(x: f32) -> f32 {
     p = r * p + 0.166_666_66;
     p = r * p + 0.5;
     let e = r * r * p + r + 1.0;
-    // 2^n: n is in [-126, 0], so the biased exponent stays in range.
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n: n is in [-126, 0], so the biased exponent n + 127 stays in range.
+    e * f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23)
 }
 
 // ---------------------------------------------------------------------------------------------
