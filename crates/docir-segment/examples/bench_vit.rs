@@ -7,7 +7,8 @@
 //! ```
 //!
 //! Each shape: 3 warm-up calls, then `--reps` timed runs of `--secs` seconds each (calls
-//! back to back); the figure is the median over the runs of each run's mean ms per call.
+//! back to back); the figure is the median over the runs of each run's mean ms per call
+//! (wall time; the CPU time of all threads per call beside it).
 //! `--reference` also times candle's own ops (the implementation before the fused CPU
 //! kernels) in the same process. Prints a table, and a JSON object as the last line.
 
@@ -62,14 +63,28 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-/// Median over `reps` runs of each run's mean ms per call.
-fn time(vit: &Vit, x: &Tensor, secs: f64, reps: usize) -> Result<f64> {
+/// This process's user + system CPU time in seconds (Linux `/proc/self/stat`, 100 ticks a
+/// second), `None` elsewhere.
+fn cpu_secs() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may hold spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// Median over `reps` runs of each run's mean wall ms per call, and of its CPU ms per call
+/// (all threads; on a loaded machine wall time includes waiting for a core, CPU time not).
+fn time(vit: &Vit, x: &Tensor, secs: f64, reps: usize) -> Result<(f64, Option<f64>)> {
     let last = vit.depth() - 1;
     for _ in 0..3 {
         vit.features(x, &[last])?;
     }
     let mut runs = Vec::with_capacity(reps);
+    let mut cpu = Vec::with_capacity(reps);
     for _ in 0..reps.max(1) {
+        let c0 = cpu_secs();
         let t = Instant::now();
         let mut n = 0usize;
         while n == 0 || t.elapsed().as_secs_f64() < secs {
@@ -77,8 +92,12 @@ fn time(vit: &Vit, x: &Tensor, secs: f64, reps: usize) -> Result<f64> {
             n += 1;
         }
         runs.push(t.elapsed().as_secs_f64() * 1e3 / n as f64);
+        if let (Some(a), Some(b)) = (c0, cpu_secs()) {
+            cpu.push((b - a) * 1e3 / n as f64);
+        }
     }
-    Ok(median(runs))
+    let cpu = (cpu.len() == runs.len()).then(|| median(cpu));
+    Ok((median(runs), cpu))
 }
 
 fn main() -> Result<()> {
@@ -90,25 +109,24 @@ fn main() -> Result<()> {
     let reference = Vit::new(&cfg, &params)?.with_fused_kernels(false);
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
-    println!("| input | batch | candle ms (fused) | candle ms (candle ops) |");
-    println!("| --- | --- | --- | --- |");
+    println!("| input | batch | candle ms (fused) | CPU ms (fused) | candle ms (candle ops) |");
+    println!("| --- | --- | --- | --- | --- |");
     for &s in &a.sizes {
         for b in [1usize, 2] {
             let x = Tensor::randn(0f32, 1f32, (b, 3, s, s), &dev)?.to_dtype(DType::F32)?;
-            let ms = time(&fused, &x, a.secs, a.reps)?;
+            let (ms, cpu) = time(&fused, &x, a.secs, a.reps)?;
             let ms_ref = if a.reference {
-                Some(time(&reference, &x, a.secs, a.reps)?)
+                Some(time(&reference, &x, a.secs, a.reps)?.0)
             } else {
                 None
             };
-            println!(
-                "| {s}² | {b} | {ms:.1} | {} |",
-                ms_ref.map_or("-".to_string(), |r| format!("{r:.1}"))
-            );
+            let opt = |v: Option<f64>| v.map_or("-".to_string(), |r| format!("{r:.1}"));
+            println!("| {s}² | {b} | {ms:.1} | {} | {} |", opt(cpu), opt(ms_ref));
             rows.push(serde_json::json!({
                 "size": s,
                 "batch": b,
                 "ms_per_call": (ms * 10.0).round() / 10.0,
+                "cpu_ms_per_call": cpu.map(|c| (c * 10.0).round() / 10.0),
                 "ms_per_call_candle_ops": ms_ref.map(|r| (r * 10.0).round() / 10.0),
             }));
         }
