@@ -345,238 +345,6 @@ fn linear(
     )
 }
 
-// ---------------------------------------------------------------------------------------------
-// Linear layers on AVX-512 with the weights packed once.
-//
-// `gemm` packs both operands on every call: for a linear layer the weight is the same each
-// time, and its packing was 13 % of a forward. Here `wᵀ` is packed once per block into
-// panels of 32 output columns (`[k][32]`, contiguous) and a register tile of up to 12 rows ×
-// 32 columns (24 accumulators) is accumulated with the inputs broadcast from memory, 256
-// steps of `k` at a time (the weight sub-panel, 32 KiB, stays in L1 across the row tiles of
-// a task). Tasks are blocks of rows, so each writes its own rows of the output.
-
-/// Columns of a weight panel (two 16-float vectors).
-const NR: usize = 32;
-/// Rows of a register tile.
-const MR: usize = 12;
-/// Steps of `k` per pass over a weight sub-panel.
-const KC: usize = 128;
-
-/// `wᵀ` of a PyTorch-layout weight `w[out × inp]`, in panels of [`NR`] columns.
-#[derive(Clone)]
-pub(crate) struct PackedWeight {
-    data: Vec<f32>,
-    inp: usize,
-    out: usize,
-}
-
-impl core::fmt::Debug for PackedWeight {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "PackedWeight({} x {})", self.out, self.inp)
-    }
-}
-
-impl PackedWeight {
-    /// `None` where the packed kernel does not apply (no AVX-512F, or `out` not a multiple of
-    /// [`NR`]): the caller keeps `gemm`.
-    pub(crate) fn new(w: &[f32], out: usize, inp: usize) -> Option<Self> {
-        if !has_avx512() || out == 0 || inp == 0 || !out.is_multiple_of(NR) || w.len() != out * inp
-        {
-            return None;
-        }
-        let mut data = vec![0f32; out * inp];
-        for (p, panel) in data.chunks_exact_mut(NR * inp).enumerate() {
-            for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = w[(p * NR + j) * inp + kk];
-                }
-            }
-        }
-        Some(Self { data, inp, out })
-    }
-}
-
-/// How a tile's accumulators start.
-#[derive(Clone, Copy)]
-enum Init<'a> {
-    /// From the bias (the first pass over `k`).
-    Bias(&'a [f32]),
-    /// From zero (the first pass, no bias).
-    Zero,
-    /// From the destination (later passes).
-    Load,
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    use core::arch::x86_64::{
-        __m512, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps,
-        _mm512_storeu_ps,
-    };
-
-    use super::{Init, MR, NR};
-
-    /// `c[r][0..32] = init + Σ_{t < kc} a[t·12 + r] · b[t·32 ..][0..32]` for `r < R` (`a` is
-    /// a packed tile: the column `t` of its rows side by side, 12 apart).
-    ///
-    /// # Safety
-    /// The CPU has AVX-512F; `a` holds `kc·12` floats, `b` holds `kc·32`, `c` holds
-    /// `(R-1)·ldc + 32`, and a bias 32.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn tile<const R: usize>(
-        a: *const f32,
-        b: *const f32,
-        kc: usize,
-        c: *mut f32,
-        ldc: usize,
-        init: Init<'_>,
-    ) {
-        // SAFETY: every offset below is inside the extents of the function's contract.
-        unsafe {
-            let mut acc: [[__m512; 2]; R] = [[_mm512_setzero_ps(); 2]; R];
-            match init {
-                Init::Bias(bias) => {
-                    let b0 = _mm512_loadu_ps(bias.as_ptr());
-                    let b1 = _mm512_loadu_ps(bias.as_ptr().add(16));
-                    for r in acc.iter_mut() {
-                        *r = [b0, b1];
-                    }
-                }
-                Init::Zero => {}
-                Init::Load => {
-                    for (i, r) in acc.iter_mut().enumerate() {
-                        *r = [
-                            _mm512_loadu_ps(c.add(i * ldc)),
-                            _mm512_loadu_ps(c.add(i * ldc + 16)),
-                        ];
-                    }
-                }
-            }
-            let mut ap = a;
-            let mut bp = b;
-            for _ in 0..kc {
-                let b0 = _mm512_loadu_ps(bp);
-                let b1 = _mm512_loadu_ps(bp.add(16));
-                for (i, r) in acc.iter_mut().enumerate() {
-                    let av = _mm512_set1_ps(*ap.add(i));
-                    r[0] = _mm512_fmadd_ps(av, b0, r[0]);
-                    r[1] = _mm512_fmadd_ps(av, b1, r[1]);
-                }
-                ap = ap.add(MR);
-                bp = bp.add(NR);
-            }
-            for (i, r) in acc.iter().enumerate() {
-                _mm512_storeu_ps(c.add(i * ldc), r[0]);
-                _mm512_storeu_ps(c.add(i * ldc + 16), r[1]);
-            }
-        }
-    }
-}
-
-/// One task's rows: `c[rows × out] = a[rows × inp] · wᵀ (+ bias)`.
-#[cfg(target_arch = "x86_64")]
-fn packed_rows(c: &mut [f32], a: &[f32], w: &PackedWeight, bias: Option<&[f32]>) {
-    let (inp, out) = (w.inp, w.out);
-    let rows = a.len() / inp;
-    // The extents `tile` needs, from the lengths (checked by the caller, asserted here so a
-    // bug cannot reach the raw pointers).
-    if c.len() != rows * out || a.len() != rows * inp || bias.is_some_and(|b| b.len() != out) {
-        return;
-    }
-    let tiles = rows.div_ceil(MR);
-    let mut apack = vec![0f32; tiles * MR * KC];
-    for k0 in (0..inp).step_by(KC) {
-        let kc = KC.min(inp - k0);
-        // This task's rows, columns k0..k0+kc, as register tiles: [tile][t][12].
-        for (ti, tile) in apack.chunks_exact_mut(MR * KC).enumerate() {
-            for i in 0..MR.min(rows - ti * MR) {
-                let src = &a[(ti * MR + i) * inp + k0..][..kc];
-                for (t, v) in src.iter().enumerate() {
-                    tile[t * MR + i] = *v;
-                }
-            }
-        }
-        for p in 0..out / NR {
-            let b = &w.data[(p * inp + k0) * NR..(p * inp + k0 + kc) * NR];
-            let init = match (k0, bias) {
-                (0, Some(bias)) => Init::Bias(&bias[p * NR..(p + 1) * NR]),
-                (0, None) => Init::Zero,
-                _ => Init::Load,
-            };
-            for (ti, at) in apack.chunks_exact(MR * KC).enumerate() {
-                let r0 = ti * MR;
-                let r = MR.min(rows - r0);
-                let cp = c[r0 * out + p * NR..].as_mut_ptr();
-                macro_rules! go {
-                    ($($n:literal)*) => {
-                        match r {
-                            $($n => {
-                                // SAFETY: `PackedWeight::new` only exists on AVX-512F CPUs; the
-                                // packed tile `at` has KC·12 ≥ kc·12 floats, `b` kc·32, `c` from
-                                // `cp` (r-1)·out + 32 (rows r0.., columns p·32..), the bias 32.
-                                unsafe { avx512::tile::<$n>(at.as_ptr(), b.as_ptr(), kc, cp, out, init) }
-                            })*
-                            _ => {}
-                        }
-                    };
-                }
-                go!(1 2 3 4 5 6 7 8 9 10 11 12);
-            }
-        }
-    }
-}
-
-/// `dst[rows × out] = x[rows × inp] · wᵀ (+ bias)` with a packed weight, rows split into
-/// tasks.
-fn packed_linear(
-    dst: &mut [f32],
-    x: &[f32],
-    w: &PackedWeight,
-    bias: Option<&[f32]>,
-) -> candle_core::Result<()> {
-    let rows = x.len() / w.inp;
-    if dst.len() != rows * w.out
-        || x.len() != rows * w.inp
-        || bias.is_some_and(|b| b.len() != w.out)
-    {
-        return Err(extent_error("packed linear"));
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        // About four tasks per thread, in whole register tiles.
-        let threads = candle_core::utils::get_num_threads().max(1);
-        let tiles = rows.div_ceil(MR);
-        let per = tiles.div_ceil(4 * threads).max(1) * MR;
-        dst.par_chunks_mut(per * w.out)
-            .zip(x.par_chunks(per * w.inp))
-            .for_each(|(c, a)| packed_rows(c, a, w, bias));
-        Ok(())
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        Err(extent_error("packed linear without AVX-512"))
-    }
-}
-
-/// A linear layer's weight as a slice and, where the CPU allows, packed.
-pub(crate) struct Weight<'a> {
-    pub w: &'a [f32],
-    pub packed: Option<&'a PackedWeight>,
-}
-
-fn linear_w(
-    dst: &mut [f32],
-    x: &[f32],
-    w: &Weight<'_>,
-    bias: Option<&[f32]>,
-    inp: usize,
-) -> candle_core::Result<()> {
-    match w.packed {
-        Some(p) if p.inp == inp => packed_linear(dst, x, p, bias),
-        _ => linear(dst, x, w.w, bias, inp),
-    }
-}
-
 /// Multi-head self-attention of a `qkv[b·n × 3c]` buffer (q, k, v of each head side by side,
 /// as the qkv projection writes them) into `out[b·n × c]`, heads before projection.
 fn attention(
@@ -657,16 +425,16 @@ fn attention(
 pub(crate) struct BlockParams<'a> {
     pub norm1_w: &'a [f32],
     pub norm1_b: &'a [f32],
-    pub qkv_w: Weight<'a>,
+    pub qkv_w: &'a [f32],
     pub qkv_b: &'a [f32],
-    pub proj_w: Weight<'a>,
+    pub proj_w: &'a [f32],
     pub proj_b: &'a [f32],
     pub ls1: &'a [f32],
     pub norm2_w: &'a [f32],
     pub norm2_b: &'a [f32],
-    pub fc1_w: Weight<'a>,
+    pub fc1_w: &'a [f32],
     pub fc1_b: &'a [f32],
-    pub fc2_w: Weight<'a>,
+    pub fc2_w: &'a [f32],
     pub fc2_b: &'a [f32],
     pub ls2: &'a [f32],
     pub eps: f32,
@@ -689,11 +457,11 @@ pub(crate) fn block_forward(
         ]
         .iter()
         .all(|s| s.len() == c)
-        && p.qkv_w.w.len() == 3 * c * c
+        && p.qkv_w.len() == 3 * c * c
         && p.qkv_b.len() == 3 * c
-        && p.proj_w.w.len() == c * c
-        && p.fc1_w.w.len() == hidden * c
-        && p.fc2_w.w.len() == c * hidden
+        && p.proj_w.len() == c * c
+        && p.fc1_w.len() == hidden * c
+        && p.fc2_w.len() == c * hidden
         && p.heads > 0
         && c.is_multiple_of(p.heads);
     if !shapes_ok {
@@ -702,18 +470,18 @@ pub(crate) fn block_forward(
     let mut y = vec![0f32; rows * c];
     layer_norm_rows(&mut y, x, p.norm1_w, p.norm1_b, p.eps);
     let mut qkv = vec![0f32; rows * 3 * c];
-    linear_w(&mut qkv, &y, &p.qkv_w, Some(p.qkv_b), c)?;
+    linear(&mut qkv, &y, p.qkv_w, Some(p.qkv_b), c)?;
     attention(&mut y, &qkv, b, n, c, p.heads)?;
     drop(qkv);
     let mut proj = vec![0f32; rows * c];
-    linear_w(&mut proj, &y, &p.proj_w, None, c)?;
+    linear(&mut proj, &y, p.proj_w, None, c)?;
     let mut x1 = x.to_vec();
     residual_rows(&mut x1, &proj, p.proj_b, p.ls1);
     layer_norm_rows(&mut y, &x1, p.norm2_w, p.norm2_b, p.eps);
     let mut h = vec![0f32; rows * hidden];
-    linear_w(&mut h, &y, &p.fc1_w, Some(p.fc1_b), c)?;
+    linear(&mut h, &y, p.fc1_w, Some(p.fc1_b), c)?;
     gelu_in_place(&mut h);
-    linear_w(&mut proj, &h, &p.fc2_w, None, hidden)?;
+    linear(&mut proj, &h, p.fc2_w, None, hidden)?;
     residual_rows(&mut x1, &proj, p.fc2_b, p.ls2);
     Ok(x1)
 }
@@ -761,15 +529,8 @@ pub(crate) mod test_access {
         w: &[f32],
         bias: Option<&[f32]>,
         inp: usize,
-    ) -> candle_core::Result<bool> {
-        let out = w.len() / inp;
-        let packed = super::PackedWeight::new(w, out, inp);
-        let weight = super::Weight {
-            w,
-            packed: packed.as_ref(),
-        };
-        super::linear_w(dst, x, &weight, bias, inp)?;
-        Ok(packed.is_some())
+    ) -> candle_core::Result<()> {
+        super::linear(dst, x, w, bias, inp)
     }
     pub(crate) fn softmax_rows(x: &mut [f32], n: usize) {
         super::softmax_rows(x, n)

@@ -3,7 +3,7 @@
 //! non-square inputs). Tensor names are those of the original DINOv2 checkpoints.
 
 use std::collections::HashMap;
-use std::sync::{Mutex, OnceLock};
+use std::sync::Mutex;
 
 use candle_core::{CpuStorage, DType, IndexOp, Storage, Tensor, D};
 
@@ -106,9 +106,6 @@ struct Block {
     fc2: Lin,
     ls2: Tensor,
     heads: usize,
-    /// qkv, proj, fc1 and fc2 weights packed for [`fused`] at the first fused forward (the
-    /// tensors are constants there: variables always take candle's ops).
-    packed: OnceLock<[Option<fused::PackedWeight>; 4]>,
 }
 
 impl Block {
@@ -126,7 +123,6 @@ impl Block {
             fc2: Lin::new(map, &format!("{p}.mlp.fc2"), h, d)?,
             ls2: take(map, &format!("{p}.ls2.gamma"), &[d])?,
             heads: cfg.num_heads,
-            packed: OnceLock::new(),
         })
     }
 
@@ -207,32 +203,19 @@ impl Block {
                 None => return Ok(None),
             }
         }
-        let hidden = self.fc1.w.dim(0)?;
-        let packed = self.packed.get_or_init(|| {
-            [
-                fused::PackedWeight::new(s[3], 3 * c, c),
-                fused::PackedWeight::new(s[5], c, c),
-                fused::PackedWeight::new(s[10], hidden, c),
-                fused::PackedWeight::new(s[12], c, hidden),
-            ]
-        });
-        let weight = |i: usize, k: usize| fused::Weight {
-            w: s[i],
-            packed: packed[k].as_ref(),
-        };
         let p = fused::BlockParams {
             norm1_w: s[1],
             norm1_b: s[2],
-            qkv_w: weight(3, 0),
+            qkv_w: s[3],
             qkv_b: s[4],
-            proj_w: weight(5, 1),
+            proj_w: s[5],
             proj_b: s[6],
             ls1: s[7],
             norm2_w: s[8],
             norm2_b: s[9],
-            fc1_w: weight(10, 2),
+            fc1_w: s[10],
             fc1_b: s[11],
-            fc2_w: weight(12, 3),
+            fc2_w: s[12],
             fc2_b: s[13],
             ls2: s[14],
             eps: self.norm1.eps,
@@ -570,7 +553,7 @@ mod fused_tests {
 
     #[test]
     fn linear_matches_candle() {
-        // Row counts off the 12-row tile, k over several 128-step passes, with and without bias.
+        // Odd row counts, with and without bias.
         for (rows, inp, out, bias) in [(1, 8, 32, true), (13, 300, 64, false), (37, 384, 96, true)]
         {
             let x = randn(&[rows, inp], 1.0, rows as u64);
