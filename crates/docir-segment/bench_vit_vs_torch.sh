@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The ViT-S/14 backbone forward, candle (examples/bench_vit.rs) against PyTorch
+# (scripts/bench_vit_torch.py), alternated for ROUNDS rounds on this machine: each round runs
+# candle and PyTorch on 2 threads, then both on 1 thread, then PyTorch on 2 threads with
+# OMP_WAIT_POLICY=PASSIVE. The candle runs also time candle's own ops (`--reference`: the
+# implementation before the fused kernels) in the same process. Prints medians and per-round ratios (PyTorch ms / candle ms: above 1
+# means candle is faster) and keeps every JSON line in OUT.
+#
+# Usage (from anywhere): bash crates/docir-segment/bench_vit_vs_torch.sh PYTHON [ROUNDS] [OUT]
+#   PYTHON: an interpreter with torch and numpy, e.g. a venv outside the repository.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=${1:?usage: bench_vit_vs_torch.sh PYTHON [ROUNDS] [OUT]}
+ROUNDS=${2:-3}
+OUT=${3:-/tmp/bench_vit_rounds.txt}
+cargo build --release -p docir-segment --example bench_vit
+BIN=target/release/examples/bench_vit
+: >"$OUT"
+echo "start $(date -u +%FT%TZ) $(uptime)"
+for r in $(seq 1 "$ROUNDS"); do
+    for t in 2 1; do
+        echo "round $r: candle, $t threads; $(uptime)"
+        echo "$r candle $t $(RAYON_NUM_THREADS=$t "$BIN" --reference | tail -n 1)" >>"$OUT"
+        echo "round $r: torch, $t threads; $(uptime)"
+        echo "$r torch $t $("$PY" scripts/bench_vit_torch.py --threads "$t" | tail -n 1)" >>"$OUT"
+    done
+    echo "round $r: torch, 2 threads, OMP_WAIT_POLICY=PASSIVE; $(uptime)"
+    echo "$r torch-passive 2 $(OMP_WAIT_POLICY=PASSIVE "$PY" scripts/bench_vit_torch.py --threads 2 | tail -n 1)" >>"$OUT"
+done
+echo "end $(date -u +%FT%TZ) $(uptime)"
+python3 - "$OUT" <<'EOF'
+import json, statistics, sys
+rows = {}
+for line in open(sys.argv[1]):
+    r, impl, t, js = line.split(" ", 3)
+    for res in json.loads(js)["results"]:
+        key = (impl, int(t), res["size"], res["batch"])
+        rows.setdefault(key, {})[int(r)] = res["ms_per_call"]
+        if res.get("ms_per_call_candle_ops") is not None:
+            rows.setdefault(("candle-ops",) + key[1:], {})[int(r)] = res["ms_per_call_candle_ops"]
+shapes = sorted({k[2:] for k in rows}, key=lambda s: (-s[0], s[1]))
+print("| input | batch | threads | candle ms | candle ops ms (before) | PyTorch ms | PyTorch passive ms | ratio per round (PyTorch/candle) |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+summary = []
+for t in (2, 1):
+    for s, b in shapes:
+        c = rows.get(("candle", t, s, b), {})
+        p = rows.get(("torch", t, s, b), {})
+        pp = rows.get(("torch-passive", t, s, b), {})
+        co = rows.get(("candle-ops", t, s, b), {})
+        med = lambda d: round(statistics.median(d.values()), 1) if d else None
+        ratios = [round(p[r] / c[r], 2) for r in sorted(c) if r in p]
+        print(f"| {s}² | {b} | {t} | {med(c)} | {med(co)} | {med(p)} | {med(pp) if pp else '-'} | {', '.join(map(str, ratios))} |")
+        summary.append({"size": s, "batch": b, "threads": t, "candle_ms": med(c), "candle_ops_ms": med(co), "torch_ms": med(p),
+                        "torch_passive_ms": med(pp), "ratios_torch_over_candle": ratios})
+print(json.dumps({"rounds": summary}))
+EOF
