@@ -14,7 +14,7 @@
 //! peak is `docir_policy::peak::fma_peak` on the same number of threads, measured first.
 //! The last line printed is a JSON object.
 
-use std::time::Duration;
+use core::time::Duration;
 
 use anyhow::Result;
 use clap::Parser;

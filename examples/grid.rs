@@ -154,7 +154,7 @@ fn run(spec_path: &Path, workers: usize) -> Result<()> {
         );
         if plain {
             let due = last_line.is_none_or(|(done, at)| {
-                done != p.done || at.elapsed() >= std::time::Duration::from_secs(300)
+                done != p.done || at.elapsed() >= core::time::Duration::from_secs(300)
             });
             if due {
                 eprintln!(

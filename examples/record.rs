@@ -159,13 +159,13 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
         v.clone()
             .ok_or_else(|| anyhow::anyhow!("--robot franka needs {flag}"))
     };
-    let env = SimEnv::new(cfg)?;
-    let tcp = env.gripper().flange_to_tcp().to_homogeneous();
-    let mut f_t_ee = [0.0f64; 16];
-    f_t_ee.copy_from_slice(tcp.as_slice());
-    let sim = SimRobot::new(env, SimRobotConfig::default(), 0)?;
-    let envelope = SafetyEnvelope::new(sim.envelope_config(LimitStrategy::ClampWithWarn))
-        .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
+    let setup = docir::sim::RobotSetup::new(&cfg)?;
+    let f_t_ee = setup.flange_to_tcp_column_major();
+    let envelope = SafetyEnvelope::new(docir::robot::sim::training_envelope(
+        &setup,
+        LimitStrategy::ClampWithWarn,
+    ))
+    .map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
     // franka-rs's deviation guard (a sphere around the session's start) encloses the box.
     let max_deviation_m = f64::from(envelope.effective_box().diagonal_m()) + 0.05;
     let arm = connect_arm(
@@ -195,7 +195,7 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
         gripper,
         base,
         wrist,
-        sim.max_step_m(),
+        setup.max_step as f32,
         Some(core::time::Duration::from_millis(50)),
     );
     rig.in_motion = IN_MOTION.clone();

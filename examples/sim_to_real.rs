@@ -383,13 +383,10 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     // The envelope, the start pose and the TCP come from the training scene: the robot's
     // base frame is the simulator's, with the table top at z = 0 (calibrate the cameras to
     // match), and the TCP is the simulated gripper's.
-    let env = SimEnv::new(scene_cfg)?;
-    let flange_to_tcp = env.gripper().flange_to_tcp().to_homogeneous();
-    let mut f_t_ee = [0.0f64; 16];
-    f_t_ee.copy_from_slice(flange_to_tcp.as_slice());
-    let sim = SimRobot::new(env, SimRobotConfig::default(), 0)?;
-    let home = sim.reset(0)?.proprio.ee_pos;
-    let mut env_cfg = sim.envelope_config(LimitStrategy::ClampWithWarn);
+    let setup = docir::sim::RobotSetup::new(&scene_cfg)?;
+    let f_t_ee = setup.flange_to_tcp_column_major();
+    let home = setup.home_position();
+    let mut env_cfg = docir::robot::sim::training_envelope(&setup, LimitStrategy::ClampWithWarn);
     env_cfg.watchdog_us = 200_000;
     env_cfg.max_command_age_us = 100_000;
     let envelope =
@@ -429,7 +426,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         gripper,
         base,
         wrist,
-        sim.max_step_m(),
+        setup.max_step as f32,
         Some(core::time::Duration::from_millis(50)),
     );
     rig.in_motion = IN_MOTION.clone();

@@ -300,21 +300,12 @@ impl SimRobot {
         let s = self.lock();
         let r = &s.env.config().robot;
         let gt = s.env.ground_truth();
-        let step = (r.max_step * 3f64.sqrt()) as f32 * (1.0 + 1e-4);
-        EnvelopeConfig {
-            workspace: Workspace {
-                min: r.workspace_min.map(|v| v as f32),
-                max: r.workspace_max.map(|v| v as f32),
-            },
-            table_clearance_m: (gt.tcp_min_z as f32).max(r.workspace_min[2] as f32),
-            max_step_m: step,
-            max_speed_mps: step / (STEP_US as f32 * 1e-6),
-            control_period_us: STEP_US,
-            watchdog_us: 3 * STEP_US,
-            max_command_age_us: STEP_US,
+        envelope_of(
+            [r.workspace_min, r.workspace_max],
+            gt.tcp_min_z,
+            r.max_step,
             strategy,
-            ..EnvelopeConfig::default()
-        }
+        )
     }
 
     /// The environment's action scale: metres per unit action.
@@ -324,6 +315,36 @@ impl SimRobot {
 
     fn now_us(&self) -> u64 {
         self.lock().steps * STEP_US
+    }
+}
+
+/// The envelope of the training scene's robot, for hardware driven by a policy trained in
+/// it: the same workspace box, table clearance, step and speed limits as
+/// [`SimRobot::envelope_config`], from the config alone (no simulator instance).
+pub fn training_envelope(setup: &docir_sim::RobotSetup, strategy: LimitStrategy) -> EnvelopeConfig {
+    envelope_of(setup.workspace, setup.tcp_min[2], setup.max_step, strategy)
+}
+
+fn envelope_of(
+    workspace: [[f64; 3]; 2],
+    tcp_min_z: f64,
+    max_step: f64,
+    strategy: LimitStrategy,
+) -> EnvelopeConfig {
+    let step = (max_step * 3f64.sqrt()) as f32 * (1.0 + 1e-4);
+    EnvelopeConfig {
+        workspace: Workspace {
+            min: workspace[0].map(|v| v as f32),
+            max: workspace[1].map(|v| v as f32),
+        },
+        table_clearance_m: (tcp_min_z as f32).max(workspace[0][2] as f32),
+        max_step_m: step,
+        max_speed_mps: step / (STEP_US as f32 * 1e-6),
+        control_period_us: STEP_US,
+        watchdog_us: 3 * STEP_US,
+        max_command_age_us: STEP_US,
+        strategy,
+        ..EnvelopeConfig::default()
     }
 }
 
@@ -596,6 +617,28 @@ mod tests {
         assert_eq!(
             SimRobotError::Sim(SimError::NeedsReset).kind(),
             ErrorKind::NotReady
+        );
+    }
+
+    #[test]
+    fn the_training_envelope_is_the_simulated_robots() {
+        let cfg = docir_sim::EnvConfig::default();
+        let setup = docir_sim::RobotSetup::new(&cfg).unwrap();
+        let robot = SimRobot::new(
+            docir_sim::SimEnv::new(cfg).unwrap(),
+            SimRobotConfig::default(),
+            0,
+        )
+        .unwrap();
+        for strategy in [LimitStrategy::ClampWithWarn, LimitStrategy::Error] {
+            assert_eq!(
+                training_envelope(&setup, strategy),
+                robot.envelope_config(strategy)
+            );
+        }
+        assert_eq!(
+            robot.reset(0).unwrap().proprio.ee_pos,
+            setup.home_position()
         );
     }
 }

@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{EnvConfig, GripperPreset, TargetMode, TaskKind};
+use crate::config::{EnvConfig, TargetMode, TaskKind};
 use crate::contact::{self, Grasp, ObjectShape, Pusher};
 use crate::error::SimError;
 use crate::gripper::GripperModel;
@@ -16,6 +16,7 @@ use crate::scene::{
     self, FingerCorridor, Object, ObjectKind, Support, BACKGROUND_ID, OBJECT_ID_BASE, ROBOT_IDS,
     TABLE_ID,
 };
+use crate::setup::RobotSetup;
 use crate::state_bank::StateBank;
 use crate::task::{self, TaskTargets};
 
@@ -306,21 +307,6 @@ impl core::fmt::Debug for SimEnv {
 
 const DT: f64 = 0.05;
 
-/// The exactly-down TCP rotation nearest to `r`: approach along −z, closing axis the
-/// horizontal projection of `r`'s y snapped to the nearest world axis.
-fn gripper_down(r: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
-    let y = r * Vector3::y();
-    let y = if y.x.abs() > y.y.abs() {
-        Vector3::new(y.x.signum(), 0.0, 0.0)
-    } else {
-        Vector3::new(0.0, y.y.signum(), 0.0)
-    };
-    let z = Vector3::new(0.0, 0.0, -1.0);
-    let x = y.cross(&z);
-    let m = nalgebra::Matrix3::from_columns(&[x, y, z]);
-    UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
-}
-
 impl SimEnv {
     /// Builds an environment (validates the config, solves the home posture, loads the Place
     /// state bank if configured).
@@ -329,42 +315,15 @@ impl SimEnv {
     /// As [`EnvConfig::validate`]; [`SimError::Config`] if `robot.home_tcp` is unreachable or
     /// no layout can be placed; state bank errors.
     pub fn new(cfg: EnvConfig) -> Result<Self, SimError> {
-        cfg.validate()?;
+        // The home posture, TCP workspace and gripper, as the hardware path sees them too.
+        let setup = RobotSetup::new(&cfg)?;
         let kin = PandaKinematics::panda();
-        let mut gripper = match cfg.robot.gripper {
-            GripperPreset::Robotiq2f140 => GripperModel::robotiq_2f140(),
-            GripperPreset::FrankaHand => GripperModel::franka_hand(),
-        };
-        if let Some(s) = cfg.robot.gripper_speed {
-            gripper.opening_speed = s;
-        }
-        // Home: the gripper pointing straight down at home_tcp.
-        let seed_flange = kin.forward(&cfg.robot.home_q);
-        let tcp_rot = gripper_down(&gripper.tcp(&seed_flange).rotation);
-        let h = cfg.robot.home_tcp;
-        let home_tcp = Isometry3::from_parts(Translation3::new(h[0], h[1], h[2]), tcp_rot);
-        let sol = kin
-            .solve_ik(
-                &cfg.robot.home_q,
-                &gripper.flange_from_tcp(&home_tcp),
-                &IkParams {
-                    max_iters: 300,
-                    ..IkParams::default()
-                },
-            )
-            .map_err(|e| SimError::config("robot.home_q", e.to_string()))?;
-        if !sol.converged || sol.position_error > 1e-4 {
-            return Err(SimError::config(
-                "robot.home_tcp",
-                format!(
-                    "unreachable with the gripper down (IK error {:.4} m)",
-                    sol.position_error
-                ),
-            ));
-        }
+        let (gripper, tcp_rot, tcp_min, tcp_max) =
+            (setup.gripper, setup.tcp_rot, setup.tcp_min, setup.tcp_max);
+        let sol_q = setup.home_q;
         let mut ik = IkParams::control_step(DT * cfg.robot.velocity_scale);
         ik.max_iters = 6;
-        ik.rest = sol.q;
+        ik.rest = sol_q;
         let pad = gripper.pad_half_extents;
         let y_world = tcp_rot * Vector3::y();
         let corridor = FingerCorridor {
@@ -372,10 +331,6 @@ impl SimEnv {
             half_along: gripper.max_opening / 2.0 + 2.0 * pad.y + 0.004,
             half_across: pad.x + 0.004,
         };
-        let pad_offset = gripper.pad_depth - gripper.tcp_depth;
-        let mut tcp_min = cfg.robot.workspace_min;
-        tcp_min[2] = tcp_min[2].max(pad.z + pad_offset + 0.001);
-        let tcp_max = cfg.robot.workspace_max;
         let pad_shape = SharedShape::cuboid(pad.x as f32, pad.y as f32, pad.z as f32);
         let palm = gripper.palm_half_extents;
         let palm_shape = SharedShape::cuboid(palm.x as f32, palm.y as f32, palm.z as f32);
@@ -411,7 +366,7 @@ impl SimEnv {
             pixel_noise: 0.0,
         };
         let state = SimState {
-            q: sol.q,
+            q: sol_q,
             qd: [0.0; 7],
             opening: gripper.max_opening,
             grasp: None,
@@ -433,7 +388,7 @@ impl SimEnv {
             ik,
             dt: DT,
             tcp_rot,
-            home_q: sol.q,
+            home_q: sol_q,
             corridor,
             tcp_min,
             tcp_max,

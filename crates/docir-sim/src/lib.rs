@@ -35,6 +35,8 @@ pub mod expert;
 #[cfg(feature = "std")]
 pub mod scene;
 #[cfg(feature = "std")]
+pub mod setup;
+#[cfg(feature = "std")]
 pub mod state_bank;
 #[cfg(feature = "std")]
 pub mod task;
@@ -51,6 +53,8 @@ pub use env::{
 pub use error::SimError;
 #[cfg(feature = "std")]
 pub use expert::Expert;
+#[cfg(feature = "std")]
+pub use setup::RobotSetup;
 #[cfg(feature = "std")]
 pub use state_bank::StateBank;
 #[cfg(feature = "std")]

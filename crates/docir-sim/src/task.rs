@@ -227,8 +227,10 @@ mod tests {
 
     /// Pick reward with the target cube held 1 cm under the TCP, lifted `dz` above its start.
     fn held_reward(shaping: PickShaping, dz: f64) -> TaskEval {
-        let mut cfg = EnvConfig::default();
-        cfg.task = TaskKind::Pick;
+        let mut cfg = EnvConfig {
+            task: TaskKind::Pick,
+            ..EnvConfig::default()
+        };
         cfg.task_params.pick_shaping = shaping;
         let t = TaskTargets {
             task: TaskKind::Pick,
