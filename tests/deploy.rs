@@ -65,7 +65,7 @@ fn ground_truth_scores_an_expert_driven_through_the_envelope() {
     let mut expert = Expert::new();
     let mut outcome = Outcome::Running;
     for _ in 0..200 {
-        let a = robot.with_env(|env| expert.act(env));
+        let a = robot.with_env(|env| expert.act(&env.ground_truth()));
         rig.gripper
             .command(&GripperCommand::from_action(a.gripper))
             .unwrap();

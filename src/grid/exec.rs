@@ -385,7 +385,7 @@ fn expert_bank(
         if env.state().steps == 0 {
             expert = docir_sim::Expert::new();
         }
-        Ok(expert.act(env))
+        Ok(expert.act(&env.ground_truth()))
     })?;
     save_bank(job, &bank, tried, path, "the scripted expert", log)
 }

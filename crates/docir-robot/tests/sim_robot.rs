@@ -35,7 +35,7 @@ fn expert_solves_pick_through_the_envelope() {
     let max_step = robot.max_step_m();
     let mut frames = 0;
     while !robot.episode_done() {
-        let a = robot.with_env(|e| expert.act(e));
+        let a = robot.with_env(|e| expert.act(&e.ground_truth()));
         let stamp = arm.now_us();
         gripper
             .command(&GripperCommand::from_action(a.gripper))

@@ -248,7 +248,7 @@ pub fn export_sim_dataset(out: &Path, cfg: &SimExportConfig) -> Result<ClassList
                     if rng.random::<bool>() { 1.0 } else { -1.0 },
                 ])
             } else {
-                expert.act(env)
+                expert.act(&env.ground_truth())
             };
             let step = env.step(&action).map_err(sim_err)?;
             t += 1;

@@ -38,7 +38,7 @@ fn run_cell(cfg: EnvConfig, args: &Args) -> anyhow::Result<(f64, f64)> {
         env.reset(args.seed + e)?;
         expert.reset();
         loop {
-            let a = expert.act(&env);
+            let a = expert.act(&env.ground_truth());
             let s = env.step(&a)?;
             steps += 1;
             if s.terminated || s.truncated {

@@ -142,7 +142,7 @@ fn expert_strip(mut cfg: EnvConfig, seed: u64, path: &Path) -> anyhow::Result<()
     let mut frames = vec![first];
     let mut expert = Expert::new();
     loop {
-        let a = expert.act(&env);
+        let a = expert.act(&env.ground_truth());
         let s = env.step(&a)?;
         let end = s.terminated || s.truncated;
         frames.push(s.obs);

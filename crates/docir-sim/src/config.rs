@@ -23,6 +23,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::SimError;
 
+/// Fixed-size head of the privileged state vector (before 3 values per other object):
+/// `tcp (3), opening (1), grasped (1), object (3), object − tcp (3), goal (3), goal − object (3)`.
+/// Here, with the dimensions it sets, so that the config does not import the task module
+/// that imports it ([`crate::task::write_state`] writes the vector).
+pub const STATE_HEAD: usize = 17;
+
 /// Which skill the episode asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -592,7 +598,7 @@ impl EnvConfig {
 
     /// Length of [`crate::env::Observation::state`] for this config.
     pub fn state_dim(&self) -> usize {
-        crate::task::STATE_HEAD + 3 * (self.num_objects() - 1)
+        STATE_HEAD + 3 * (self.num_objects() - 1)
     }
 
     /// Checks the config for anything that cannot work.

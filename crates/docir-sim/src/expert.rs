@@ -6,9 +6,10 @@
 //! cube is dropped elsewhere it is picked up again. It proves the tasks are solvable with the
 //! simulator's contact rules, and it is a cheap source of Place start states and demos.
 
+use crate::api::Action;
 use crate::config::TaskKind;
-use crate::env::{Action, SimEnv};
 use crate::scene::{Object, Support};
+use crate::state::GroundTruth;
 
 /// What the expert is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -63,9 +64,9 @@ impl Expert {
         *self = Self::new();
     }
 
-    /// The action for the current state of `env`.
-    pub fn act(&mut self, env: &SimEnv) -> Action {
-        let gt = env.ground_truth();
+    /// The action for an environment's current state, from its ground truth
+    /// ([`crate::env::SimEnv::ground_truth`]).
+    pub fn act(&mut self, gt: &GroundTruth<'_>) -> Action {
         let st = gt.state;
         if st.steps == 0 && self.steps > 0 {
             self.reset();

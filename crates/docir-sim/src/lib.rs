@@ -23,6 +23,8 @@ pub use render::{Camera, DrawItem, Lighting, Rasterizer, RenderError};
 
 // --- std: scene, contact, tasks, environments (owned by the scene/env helper) ---
 #[cfg(feature = "std")]
+pub mod api;
+#[cfg(feature = "std")]
 pub mod config;
 #[cfg(feature = "std")]
 pub mod contact;
@@ -36,6 +38,8 @@ pub mod expert;
 pub mod scene;
 #[cfg(feature = "std")]
 pub mod setup;
+#[cfg(feature = "std")]
+pub mod state;
 #[cfg(feature = "std")]
 pub mod state_bank;
 #[cfg(feature = "std")]

@@ -9,8 +9,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
-use crate::env::SimState;
 use crate::error::SimError;
+use crate::state::SimState;
 
 const FORMAT: &str = "docir-sim/state-bank";
 const VERSION: u32 = 1;

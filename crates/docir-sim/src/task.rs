@@ -36,9 +36,7 @@ pub fn reward_id(cfg: &EnvConfig) -> &'static str {
     }
 }
 
-/// Fixed-size head of the privileged state vector (before 3 values per other object):
-/// `tcp (3), opening (1), grasped (1), object (3), object − tcp (3), goal (3), goal − object (3)`.
-pub const STATE_HEAD: usize = 17;
+pub use crate::config::STATE_HEAD;
 
 /// The task-relevant part of an episode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

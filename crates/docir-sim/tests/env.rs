@@ -213,7 +213,7 @@ fn state_bank_round_trip_and_corrupt_files() {
         env.reset(seed).unwrap();
         let mut ex = Expert::new();
         loop {
-            let s = env.step(&ex.act(&env)).unwrap();
+            let s = env.step(&ex.act(&env.ground_truth())).unwrap();
             if s.terminated || s.truncated {
                 break;
             }
@@ -236,7 +236,7 @@ fn state_bank_round_trip_and_corrupt_files() {
         assert!(obs.proprio.grasped);
         let mut ex = Expert::new();
         let ok = loop {
-            let s = penv.step(&ex.act(&penv)).unwrap();
+            let s = penv.step(&ex.act(&penv.ground_truth())).unwrap();
             if s.terminated || s.truncated {
                 break s.info.success;
             }
@@ -289,7 +289,7 @@ fn expert_solves_every_cell_on_a_few_episodes() {
                     env.reset(seed).unwrap();
                     let mut ex = Expert::new();
                     let s = loop {
-                        let s = env.step(&ex.act(&env)).unwrap();
+                        let s = env.step(&ex.act(&env.ground_truth())).unwrap();
                         if s.terminated || s.truncated {
                             break s;
                         }
@@ -313,7 +313,7 @@ fn expert_solves_every_cell_on_a_few_episodes() {
         env.reset(0).unwrap();
         let mut ex = Expert::new();
         let s = loop {
-            let s = env.step(&ex.act(&env)).unwrap();
+            let s = env.step(&ex.act(&env.ground_truth())).unwrap();
             if s.terminated || s.truncated {
                 break s;
             }
@@ -390,7 +390,7 @@ fn place_rewards_commanding_the_release_over_the_target_only() {
     // Carry the cube over the target with the expert, then compare holding and releasing.
     let mut best_over: Option<f32> = None;
     for _ in 0..100 {
-        let mut a = expert.act(&env);
+        let mut a = expert.act(&env.ground_truth());
         if a.gripper <= 0.0 {
             // The expert is about to release: that step is over the target.
             a.delta = [0.0; 3];

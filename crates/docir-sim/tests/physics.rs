@@ -23,7 +23,7 @@ fn act(dx: f32, dy: f32, dz: f32, close: bool) -> Action {
 fn run_expert_to_success(env: &mut SimEnv) -> u32 {
     let mut expert = Expert::new();
     for _ in 0..200 {
-        let a = expert.act(env);
+        let a = expert.act(&env.ground_truth());
         let s = env.step(&a).unwrap();
         if s.terminated || s.truncated {
             assert!(s.info.success, "expert failed: {:?}", s.info);
@@ -102,7 +102,7 @@ fn release_over_a_plate_lands_on_it() {
     let mut expert = Expert::new();
     let mut done = false;
     for _ in 0..100 {
-        let a = expert.act(&env);
+        let a = expert.act(&env.ground_truth());
         let s = env.step(&a).unwrap();
         if s.terminated {
             assert!(s.info.success);
