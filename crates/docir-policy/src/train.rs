@@ -245,7 +245,7 @@ where
         // row on, the directory always holds a checkpoint to resume from.
         checkpoint::save_slot(out, Slot::Latest, &ppo, &opts.env, None, 0.0)?;
     }
-    let mut pool = EnvPool::new(
+    let mut pool = EnvPool::from_envs(
         (0..opts.ppo.num_envs)
             .map(|_| make_env(&opts.env))
             .collect::<Result<Vec<_>>>()?,

@@ -42,7 +42,7 @@ fn setup(seed: u64, total: u64) -> (Ppo, EnvPool<ReachEnv>) {
     };
     let agent = ActorCritic::new(policy, &Device::Cpu, seed).unwrap();
     let ppo = Ppo::new(ppo_cfg.clone(), agent).unwrap();
-    let pool = EnvPool::new(
+    let pool = EnvPool::from_envs(
         (0..ppo_cfg.num_envs).map(|_| ReachEnv::new(env)).collect(),
         seed << 32,
     );

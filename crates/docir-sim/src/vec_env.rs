@@ -1,45 +1,42 @@
-//! A batch of environments stepped in parallel on a rayon pool, with auto-reset.
+//! A batch of environments stepped in parallel on a rayon pool, with Gymnasium-style
+//! auto-reset: what PPO trains from and what the throughput benchmark measures.
 //!
-//! Environment `i`'s `k`-th episode uses the seed `sub_seed(sub_seed(seed, i), k)`, so the
-//! batch's trajectories depend only on `(seed, actions)`, never on the thread count or
-//! scheduling. When an episode ends inside [`VecEnv::step`], the returned [`Step`] carries the
-//! new episode's first observation in `obs` and the ended episode's last one in `final_obs`
-//! (needed to bootstrap values on truncation).
+//! Episode `k` of environment `i` (of `n`) uses the seed `base_seed + k·n + i`, so the
+//! batch's trajectories depend only on `(base_seed, actions)`, never on the thread count or
+//! scheduling, and two batches whose base seeds are further apart than the episodes they run
+//! never share an episode. When an episode ends inside [`VecEnv::step`], the returned
+//! [`Step`] carries the new episode's first observation in `obs` and the ended episode's last
+//! one in `final_obs` (needed to bootstrap values on truncation).
 
 use rayon::prelude::*;
 
+use crate::api::{Action, Env, Observation, Step};
 use crate::config::EnvConfig;
-use crate::env::{Action, Env, Observation, SimEnv, Step};
+use crate::env::SimEnv;
 use crate::error::SimError;
-use crate::scene::sub_seed;
 
-/// `num_envs` independent [`SimEnv`]s.
+/// `n` independent environments of any [`Env`] (by default [`SimEnv`]s).
 #[derive(Debug)]
-pub struct VecEnv {
-    envs: Vec<SimEnv>,
+pub struct VecEnv<E = SimEnv> {
+    envs: Vec<E>,
+    base_seed: u64,
     episodes: Vec<u64>,
-    seed: u64,
     pool: Option<rayon::ThreadPool>,
 }
 
-impl VecEnv {
-    /// Builds `num_envs` environments stepped on rayon's global pool.
+impl VecEnv<SimEnv> {
+    /// Builds `num_envs` simulators of `cfg`, stepped on rayon's global pool.
     ///
     /// # Errors
     /// As [`SimEnv::new`]; [`SimError::Config`] for `num_envs == 0`.
-    pub fn new(cfg: EnvConfig, num_envs: usize, seed: u64) -> Result<Self, SimError> {
+    pub fn new(cfg: EnvConfig, num_envs: usize, base_seed: u64) -> Result<Self, SimError> {
         if num_envs == 0 {
             return Err(SimError::config("num_envs", "must be at least 1"));
         }
         let envs = (0..num_envs)
             .map(|_| SimEnv::new(cfg.clone()))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self {
-            envs,
-            episodes: vec![0; num_envs],
-            seed,
-            pool: None,
-        })
+        Ok(Self::from_envs(envs, base_seed))
     }
 
     /// As [`VecEnv::new`] on a dedicated pool of `threads` threads.
@@ -49,16 +46,29 @@ impl VecEnv {
     pub fn with_threads(
         cfg: EnvConfig,
         num_envs: usize,
-        seed: u64,
+        base_seed: u64,
         threads: usize,
     ) -> Result<Self, SimError> {
-        let mut v = Self::new(cfg, num_envs, seed)?;
+        let mut v = Self::new(cfg, num_envs, base_seed)?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.max(1))
             .build()
             .map_err(|e| SimError::config("threads", e.to_string()))?;
         v.pool = Some(pool);
         Ok(v)
+    }
+}
+
+impl<E: Env + Send> VecEnv<E> {
+    /// A batch over `envs` (not yet reset), stepped on rayon's current pool.
+    pub fn from_envs(envs: Vec<E>, base_seed: u64) -> Self {
+        let n = envs.len();
+        Self {
+            envs,
+            base_seed,
+            episodes: vec![0; n],
+            pool: None,
+        }
     }
 
     /// Number of environments.
@@ -67,57 +77,48 @@ impl VecEnv {
     }
 
     /// The environments (e.g. for the expert's ground truth).
-    pub fn envs(&self) -> &[SimEnv] {
+    pub fn envs(&self) -> &[E] {
         &self.envs
     }
 
-    fn episode_seed(&self, i: usize) -> u64 {
-        sub_seed(sub_seed(self.seed, i as u64), self.episodes[i])
+    /// The seed of episode `k` of env `i`.
+    fn seed(&self, i: usize, k: u64) -> u64 {
+        let n = self.envs.len() as u64;
+        self.base_seed
+            .wrapping_add(k.wrapping_mul(n))
+            .wrapping_add(i as u64)
     }
 
-    fn run<R: Send>(
-        &mut self,
-        f: impl Fn(usize, &mut SimEnv, u64, &mut u64) -> R + Sync + Send,
-    ) -> Vec<R> {
-        let seed = self.seed;
-        let work = |(i, (env, ep)): (usize, (&mut SimEnv, &mut u64))| f(i, env, seed, ep);
-        let envs = &mut self.envs;
-        let eps = &mut self.episodes;
-        match &self.pool {
-            Some(pool) => pool.install(|| {
-                envs.par_iter_mut()
-                    .zip(eps.par_iter_mut())
-                    .enumerate()
-                    .map(work)
-                    .collect()
-            }),
-            None => envs
-                .par_iter_mut()
-                .zip(eps.par_iter_mut())
-                .enumerate()
-                .map(work)
-                .collect(),
+    fn on_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
+        match pool {
+            Some(p) => p.install(f),
+            None => f(),
         }
     }
 
-    /// Starts a new episode in every environment.
+    /// Starts the current episode of every environment (the first, on a fresh batch).
     ///
     /// # Errors
     /// The first environment's reset error.
     pub fn reset(&mut self) -> Result<Vec<Observation>, SimError> {
-        let _ = self.episode_seed(0);
-        let out = self.run(|i, env, seed, ep| {
-            *ep += 1;
-            env.reset(sub_seed(sub_seed(seed, i as u64), *ep))
-        });
-        out.into_iter().collect()
+        let seeds: Vec<u64> = (0..self.envs.len())
+            .map(|i| self.seed(i, self.episodes[i]))
+            .collect();
+        let envs = &mut self.envs;
+        Self::on_pool(self.pool.as_ref(), || {
+            envs.par_iter_mut()
+                .zip(seeds)
+                .map(|(env, s)| env.reset(s))
+                .collect()
+        })
     }
 
-    /// Steps every environment with its action; ended episodes are reset automatically.
+    /// Steps every environment with its action; an ended episode is reset at once with the
+    /// next episode's seed.
     ///
     /// # Errors
     /// [`SimError::BatchSize`] for a wrong number of actions, otherwise the first
-    /// environment's error (non-finite action, ...).
+    /// environment's error (non-finite action, not reset, ...).
     pub fn step(&mut self, actions: &[Action]) -> Result<Vec<Step>, SimError> {
         if actions.len() != self.envs.len() {
             return Err(SimError::BatchSize {
@@ -125,20 +126,30 @@ impl VecEnv {
                 expected: self.envs.len(),
             });
         }
-        let out = self.run(|i, env, seed, ep| -> Result<Step, SimError> {
-            if env.needs_reset() {
-                *ep += 1;
-                env.reset(sub_seed(sub_seed(seed, i as u64), *ep))?;
+        let next: Vec<u64> = (0..self.envs.len())
+            .map(|i| self.seed(i, self.episodes[i] + 1))
+            .collect();
+        let envs = &mut self.envs;
+        let steps: Vec<Step> = Self::on_pool(self.pool.as_ref(), || {
+            envs.par_iter_mut()
+                .zip(actions.par_iter())
+                .zip(next)
+                .map(|((env, a), seed)| -> Result<Step, SimError> {
+                    let mut s = env.step(a)?;
+                    if s.terminated || s.truncated {
+                        let first = env.reset(seed)?;
+                        let last = core::mem::replace(&mut s.obs, first);
+                        s.final_obs = Some(Box::new(last));
+                    }
+                    Ok(s)
+                })
+                .collect::<Result<_, _>>()
+        })?;
+        for (i, s) in steps.iter().enumerate() {
+            if s.terminated || s.truncated {
+                self.episodes[i] += 1;
             }
-            let mut step = env.step(&actions[i])?;
-            if step.terminated || step.truncated {
-                *ep += 1;
-                let first = env.reset(sub_seed(sub_seed(seed, i as u64), *ep))?;
-                let last = core::mem::replace(&mut step.obs, first);
-                step.final_obs = Some(Box::new(last));
-            }
-            Ok(step)
-        });
-        out.into_iter().collect()
+        }
+        Ok(steps)
     }
 }
