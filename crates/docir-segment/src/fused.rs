@@ -312,11 +312,30 @@ fn parallelism() -> Parallelism {
     }
 }
 
-/// `x[rows × in] · wᵀ (+ bias)` for a PyTorch-layout weight `w[out × in]`, into `dst[rows × out]`.
+/// A linear layer's weight: PyTorch's layout `w[out × in]`, or its transpose `[in × out]`
+/// stored contiguously (which `gemm` reads in place: with PyTorch's layout it packs the
+/// weight on every call, a third of a 112² forward).
+#[derive(Clone, Copy)]
+pub(crate) enum Weight<'a> {
+    /// `w[out × in]`.
+    Torch(&'a [f32]),
+    /// `wᵀ[in × out]`.
+    Transposed(&'a [f32]),
+}
+
+impl Weight<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Weight::Torch(w) | Weight::Transposed(w) => w.len(),
+        }
+    }
+}
+
+/// `x[rows × in] · wᵀ (+ bias)` into `dst[rows × out]`.
 fn linear(
     dst: &mut [f32],
     x: &[f32],
-    w: &[f32],
+    w: Weight<'_>,
     bias: Option<&[f32]>,
     inp: usize,
 ) -> candle_core::Result<()> {
@@ -325,6 +344,18 @@ fn linear(
     if let Some(b) = bias {
         fill_rows(dst, b);
     }
+    let rhs = match w {
+        Weight::Torch(data) => Mat {
+            data,
+            rs: 1,
+            cs: inp,
+        },
+        Weight::Transposed(data) => Mat {
+            data,
+            rs: out,
+            cs: 1,
+        },
+    };
     matmul(
         dst,
         out,
@@ -334,11 +365,7 @@ fn linear(
             rs: inp,
             cs: 1,
         },
-        Mat {
-            data: w,
-            rs: 1,
-            cs: inp,
-        },
+        rhs,
         (rows, out, inp),
         1.0,
         parallelism(),
@@ -425,16 +452,16 @@ fn attention(
 pub(crate) struct BlockParams<'a> {
     pub norm1_w: &'a [f32],
     pub norm1_b: &'a [f32],
-    pub qkv_w: &'a [f32],
+    pub qkv_w: Weight<'a>,
     pub qkv_b: &'a [f32],
-    pub proj_w: &'a [f32],
+    pub proj_w: Weight<'a>,
     pub proj_b: &'a [f32],
     pub ls1: &'a [f32],
     pub norm2_w: &'a [f32],
     pub norm2_b: &'a [f32],
-    pub fc1_w: &'a [f32],
+    pub fc1_w: Weight<'a>,
     pub fc1_b: &'a [f32],
-    pub fc2_w: &'a [f32],
+    pub fc2_w: Weight<'a>,
     pub fc2_b: &'a [f32],
     pub ls2: &'a [f32],
     pub eps: f32,
@@ -529,7 +556,13 @@ pub(crate) mod test_access {
         w: &[f32],
         bias: Option<&[f32]>,
         inp: usize,
+        transposed: bool,
     ) -> candle_core::Result<()> {
+        let w = if transposed {
+            super::Weight::Transposed(w)
+        } else {
+            super::Weight::Torch(w)
+        };
         super::linear(dst, x, w, bias, inp)
     }
     pub(crate) fn softmax_rows(x: &mut [f32], n: usize) {

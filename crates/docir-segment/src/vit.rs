@@ -3,7 +3,7 @@
 //! non-square inputs). Tensor names are those of the original DINOv2 checkpoints.
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::{Mutex, OnceLock};
 
 use candle_core::{CpuStorage, DType, IndexOp, Storage, Tensor, D};
 
@@ -106,6 +106,10 @@ struct Block {
     fc2: Lin,
     ls2: Tensor,
     heads: usize,
+    /// qkv, proj, fc1 and fc2 weights transposed (`[in × out]`, contiguous) for
+    /// [`fused`], made at the first fused forward: the tensors are constants there, as
+    /// variables always take candle's ops. `None` if they could not be made.
+    weights_t: OnceLock<Option<[Tensor; 4]>>,
 }
 
 impl Block {
@@ -123,6 +127,7 @@ impl Block {
             fc2: Lin::new(map, &format!("{p}.mlp.fc2"), h, d)?,
             ls2: take(map, &format!("{p}.ls2.gamma"), &[d])?,
             heads: cfg.num_heads,
+            weights_t: OnceLock::new(),
         })
     }
 
@@ -190,6 +195,32 @@ impl Block {
         {
             return Ok(None);
         }
+        let wt = self
+            .weights_t
+            .get_or_init(|| {
+                let t = |w: &Tensor| w.t().and_then(|t| t.contiguous()).ok();
+                Some([
+                    t(&self.qkv.w)?,
+                    t(&self.proj.w)?,
+                    t(&self.fc1.w)?,
+                    t(&self.fc2.w)?,
+                ])
+            })
+            .as_ref();
+        let mut tensors = tensors;
+        if let Some(wt) = wt {
+            for (i, w) in [3, 5, 10, 12].into_iter().zip(wt) {
+                tensors[i] = w;
+            }
+        }
+        let transposed = wt.is_some();
+        let weight = |w| {
+            if transposed {
+                fused::Weight::Transposed(w)
+            } else {
+                fused::Weight::Torch(w)
+            }
+        };
         let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
         let mut s: Vec<&[f32]> = Vec::with_capacity(guards.len());
         for (storage, layout) in &guards {
@@ -206,16 +237,16 @@ impl Block {
         let p = fused::BlockParams {
             norm1_w: s[1],
             norm1_b: s[2],
-            qkv_w: s[3],
+            qkv_w: weight(s[3]),
             qkv_b: s[4],
-            proj_w: s[5],
+            proj_w: weight(s[5]),
             proj_b: s[6],
             ls1: s[7],
             norm2_w: s[8],
             norm2_b: s[9],
-            fc1_w: s[10],
+            fc1_w: weight(s[10]),
             fc1_b: s[11],
-            fc2_w: s[12],
+            fc2_w: weight(s[12]),
             fc2_b: s[13],
             ls2: s[14],
             eps: self.norm1.eps,
@@ -556,25 +587,33 @@ mod fused_tests {
         // Odd row counts, with and without bias.
         for (rows, inp, out, bias) in [(1, 8, 32, true), (13, 300, 64, false), (37, 384, 96, true)]
         {
-            let x = randn(&[rows, inp], 1.0, rows as u64);
-            let w = randn(&[out, inp], 0.1, inp as u64);
-            let b = randn(&[out], 1.0, out as u64);
-            let mut want = x.matmul(&w.t().unwrap()).unwrap();
-            if bias {
-                want = want.broadcast_add(&b).unwrap();
+            for transposed in [false, true] {
+                let x = randn(&[rows, inp], 1.0, rows as u64);
+                let w = randn(&[out, inp], 0.1, inp as u64);
+                let b = randn(&[out], 1.0, out as u64);
+                let mut want = x.matmul(&w.t().unwrap()).unwrap();
+                if bias {
+                    want = want.broadcast_add(&b).unwrap();
+                }
+                let bv = b.to_vec1::<f32>().unwrap();
+                let wv = if transposed {
+                    w.t().unwrap().contiguous().unwrap()
+                } else {
+                    w.clone()
+                };
+                let mut got = vec![0f32; rows * out];
+                k::linear(
+                    &mut got,
+                    &x.flatten_all().unwrap().to_vec1().unwrap(),
+                    &wv.flatten_all().unwrap().to_vec1().unwrap(),
+                    bias.then_some(bv.as_slice()),
+                    inp,
+                    transposed,
+                )
+                .unwrap();
+                let got = Tensor::from_vec(got, (rows, out), &Device::Cpu).unwrap();
+                assert!(max_rel(&got, &want) < 1e-5, "{rows}x{inp} -> {out}");
             }
-            let bv = b.to_vec1::<f32>().unwrap();
-            let mut got = vec![0f32; rows * out];
-            k::linear(
-                &mut got,
-                &x.flatten_all().unwrap().to_vec1().unwrap(),
-                &w.flatten_all().unwrap().to_vec1().unwrap(),
-                bias.then_some(bv.as_slice()),
-                inp,
-            )
-            .unwrap();
-            let got = Tensor::from_vec(got, (rows, out), &Device::Cpu).unwrap();
-            assert!(max_rel(&got, &want) < 1e-5, "{rows}x{inp} -> {out}");
         }
     }
 
