@@ -146,7 +146,7 @@ fn main() -> Result<()> {
         &out,
         false,
         &device,
-        |cfg| SimEnv::new(cfg.clone()).map_err(|e| PolicyError::Sim(e.to_string())),
+        |cfg| SimEnv::new(cfg.clone()).map_err(PolicyError::Sim),
         &mut |p| rows.push(p.metrics.iter().map(|(k, v)| (k.clone(), *v)).collect()),
     )?;
     let agent = docir_policy::ActorCritic::new(policy.clone(), &device, 0)?;

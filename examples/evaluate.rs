@@ -69,7 +69,7 @@ fn main() -> Result<()> {
     };
     env.validate()?;
     let mut envs = (0..a.envs.clamp(1, a.episodes.max(1)))
-        .map(|_| SimEnv::new(env.clone()).map_err(|e| PolicyError::Sim(e.to_string())))
+        .map(|_| SimEnv::new(env.clone()).map_err(PolicyError::Sim))
         .collect::<Result<Vec<_>, _>>()?;
     let t0 = std::time::Instant::now();
     let first = a

@@ -18,7 +18,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Parser;
 use docir_policy::actor_critic::PolicyConfig;
-use docir_policy::backbone::{EncoderConfig, EncoderKind};
+use docir_policy::encoder::{EncoderConfig, EncoderKind};
 use docir_policy::obs::{Method, ObsSpec};
 use docir_policy::ppo::PpoConfig;
 use docir_policy::train::{run, RunOptions};
@@ -190,7 +190,7 @@ fn main() -> Result<()> {
         &a.out,
         a.resume,
         &device,
-        |cfg| SimEnv::new(cfg.clone()).map_err(|e| PolicyError::Sim(e.to_string())),
+        |cfg| SimEnv::new(cfg.clone()).map_err(PolicyError::Sim),
         &mut |p| {
             let m = p.metrics;
             let g = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);

@@ -301,7 +301,10 @@ fn a_check_reads_everything_and_moves_nothing() {
     let controller = tiny_controller(obs.id_map.num_objects());
     let mut truth = TrueMasks::new(robot.clone());
     let before = robot.observation().proprio.ee_pos;
-    let check = rig.check(&mut truth, &controller, Some("any")).unwrap();
+    // The target by its class name, as an operator or the scene gives it.
+    let name = SimScene::new(robot.clone()).object_class(obs.target).unwrap();
+    assert!(rig.check(&mut truth, &controller, Some("cube_octarine")).is_err());
+    let check = rig.check(&mut truth, &controller, Some(&name)).unwrap();
     assert!(check.inside_envelope, "{:?}", check.ee_pos);
     assert_eq!(check.views[0].0, (SIZE, SIZE));
     assert!(!check.views[0].1.is_empty(), "the base view sees no object");
@@ -625,4 +628,27 @@ fn poisoned_controller(var: &str) -> Controller {
     v.set(&candle_core::Tensor::from_slice(&values, v.dims(), &Device::Cpu).unwrap())
         .unwrap();
     Controller::new(net).unwrap()
+}
+
+#[test]
+fn true_masks_find_the_target_the_scene_names_and_refuse_others() {
+    let robot = sim_robot(0);
+    let mut scene = SimScene::new(robot.clone());
+    let truth = TrueMasks::new(robot.clone());
+    for seed in 0..4 {
+        let name = scene.reset(seed).unwrap();
+        let target = robot.observation().target;
+        assert_eq!(truth.target_index(&name).unwrap(), target, "seed {seed}: {name}");
+        // Another object of the episode is another index.
+        let other = (0..3)
+            .find(|&i| i != target && scene.object_class(i).is_some())
+            .unwrap();
+        let other_name = scene.object_class(other).unwrap();
+        assert_eq!(truth.target_index(&other_name).unwrap(), other);
+        let e = truth.target_index("cube_octarine").unwrap_err();
+        assert!(
+            matches!(&e, DeployError::UnknownTarget { known, .. } if known.contains(&name)),
+            "{e}"
+        );
+    }
 }

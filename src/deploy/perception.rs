@@ -250,8 +250,20 @@ impl Perception for TrueMasks {
         ])
     }
 
-    fn target_index(&self, _target: &str) -> Result<usize, DeployError> {
-        // The simulator knows the target by index; the name is for people.
-        Ok(self.robot.observation().target)
+    /// The object of the current episode whose class is `target` (what the scene named).
+    fn target_index(&self, target: &str) -> Result<usize, DeployError> {
+        self.robot.with_env(|env| {
+            let n = env.state().objects.len();
+            let classes: Vec<Option<String>> = (0..n)
+                .map(|i| super::scene::sim_object_class(env, i))
+                .collect();
+            classes
+                .iter()
+                .position(|c| c.as_deref() == Some(target))
+                .ok_or_else(|| DeployError::UnknownTarget {
+                    target: target.to_string(),
+                    known: classes.into_iter().flatten().collect::<Vec<_>>().join(", "),
+                })
+        })
     }
 }

@@ -54,18 +54,22 @@ impl SimScene {
     /// The class name (`cube_red`, `plate_blue`, …) of object `index` of the current episode:
     /// its kind and the nearest palette colour, as the segmenter's sim classes are named.
     pub fn object_class(&self, index: usize) -> Option<String> {
-        self.robot.with_env(|env| {
-            let palette = &env.config().palette;
-            let o = env.state().objects.get(index)?;
-            let (kind, names) = match o.kind {
-                docir_sim::scene::ObjectKind::Cube => ("cube", &palette.cubes),
-                docir_sim::scene::ObjectKind::Plate => ("plate", &palette.plates),
-                docir_sim::scene::ObjectKind::Distractor => return None,
-            };
-            let name = palette.nearest_name(o.colour, names)?;
-            Some(format!("{kind}_{name}"))
-        })
+        self.robot.with_env(|env| sim_object_class(env, index))
     }
+}
+
+/// The class name of object `index` of `env`'s current episode (see
+/// [`SimScene::object_class`]); `None` for a distractor or no such object.
+pub(super) fn sim_object_class(env: &docir_sim::SimEnv, index: usize) -> Option<String> {
+    let palette = &env.config().palette;
+    let o = env.state().objects.get(index)?;
+    let (kind, names) = match o.kind {
+        docir_sim::scene::ObjectKind::Cube => ("cube", &palette.cubes),
+        docir_sim::scene::ObjectKind::Plate => ("plate", &palette.plates),
+        docir_sim::scene::ObjectKind::Distractor => return None,
+    };
+    let name = palette.nearest_name(o.colour, names)?;
+    Some(format!("{kind}_{name}"))
 }
 
 impl Scene for SimScene {

@@ -165,7 +165,7 @@ fn train(
         &dir,
         resume,
         device,
-        |cfg| SimEnv::new(cfg.clone()).map_err(|e| PolicyError::Sim(e.to_string())),
+        |cfg| SimEnv::new(cfg.clone()).map_err(PolicyError::Sim),
         &mut |p| {
             if p.global_step >= last_logged + 10_000 || p.global_step == p.total_steps {
                 last_logged = p.global_step;

@@ -21,7 +21,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::backbone::{default_encoder, Encoder, EncoderConfig};
+use crate::encoder::{default_encoder, Encoder, EncoderConfig};
 use crate::limits::{at_most, MAX_CHANNELS, MAX_IMAGE_SIDE, MAX_LAYERS, MAX_PARAMETERS, MAX_WIDTH};
 use crate::obs::{Camera, Method, ObsSpec, ObsTensors};
 use crate::{OutputComponent, PolicyError, Result};

@@ -21,7 +21,7 @@ pub enum PolicyError {
     },
     /// The simulator failed.
     #[error("simulator: {0}")]
-    Sim(String),
+    Sim(#[from] docir_sim::error::SimError),
     /// An observation does not match the observation spec the network was built for.
     #[error("observation of env {env} does not match the spec: {what}")]
     ObsMismatch {
@@ -171,9 +171,3 @@ impl PolicyError {
 
 /// Shorthand for results of this crate.
 pub type Result<T, E = PolicyError> = core::result::Result<T, E>;
-
-impl From<docir_sim::error::SimError> for PolicyError {
-    fn from(e: docir_sim::error::SimError) -> Self {
-        PolicyError::Sim(alloc::string::ToString::to_string(&e))
-    }
-}

@@ -304,8 +304,7 @@ pub fn evaluate_episodes<E: Env + Send>(
             SEEDS_PER_SET
         )));
     }
-    let sim =
-        |e: docir_sim::error::SimError| PolicyError::Sim(alloc::string::ToString::to_string(&e));
+    let sim = PolicyError::Sim;
     let seed_of = |k: usize| seeds.seed(first_index + k as u64);
     let spec = agent.config().obs.clone();
     let mut encoder = ObsEncoder::new(spec.clone())?;

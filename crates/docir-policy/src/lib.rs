@@ -3,14 +3,13 @@
 
 extern crate alloc;
 
-// owned by the speed helper
+// The fast CPU paths: the convolutions, the encoders built on them, the fused optimiser.
 pub mod conv;
 pub mod encoder;
 pub mod optim;
 
 pub mod actor_critic;
 mod allocator;
-pub mod backbone;
 pub mod checkpoint;
 pub mod device;
 pub mod error;

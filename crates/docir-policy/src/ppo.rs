@@ -518,8 +518,9 @@ impl Ppo {
                 let mut fin = ObsBatch::zeros(&spec, truncated_envs.len());
                 for (row, &e) in truncated_envs.iter().enumerate() {
                     let obs = steps[e].final_obs.as_deref().ok_or_else(|| {
-                        PolicyError::Sim(alloc::format!(
-                            "env {e} was truncated without a final observation"
+                        PolicyError::Config(alloc::format!(
+                            "env {e} was truncated without a final observation (a vector env \
+                             must return the ended episode's last one)"
                         ))
                     })?;
                     self.encoder.write(e, obs, &mut fin, row)?;

@@ -3,7 +3,6 @@
 //! the ended episode's last observation comes back as `final_obs`, so truncated episodes can
 //! be bootstrapped).
 
-use alloc::string::ToString;
 use alloc::vec::Vec;
 
 use docir_sim::env::{Action, Env, Observation, Step};
@@ -34,7 +33,7 @@ pub trait VectorEnv {
 pub type EnvPool<E> = docir_sim::VecEnv<E>;
 
 fn sim(e: docir_sim::error::SimError) -> PolicyError {
-    PolicyError::Sim(e.to_string())
+    PolicyError::Sim(e)
 }
 
 impl<E: Env + Send> VectorEnv for docir_sim::VecEnv<E> {

@@ -523,8 +523,7 @@ impl SimEnv {
             );
             let sol = self
                 .kin
-                .solve_ik(&q_old, &self.gripper.flange_from_tcp(&tcp_t), &self.ik)
-                .map_err(|e| SimError::Assets(format!("IK: {e}")))?;
+                .solve_ik(&q_old, &self.gripper.flange_from_tcp(&tcp_t), &self.ik)?;
             q_new = sol.q;
             ik_limited = sol.position_error > 1e-3;
             pushers = self.pushers(&q_new, opening, grasp.as_ref(), &self.state.objects);

@@ -97,6 +97,9 @@ pub enum SimError {
     /// Loading the robot description or meshes failed.
     #[error("robot assets: {0}")]
     Assets(String),
+    /// The inverse kinematics of a control step failed (a non-finite target or joint state).
+    #[error("inverse kinematics: {0}")]
+    Kinematics(#[from] crate::kinematics::KinematicsError),
 }
 
 impl SimError {

@@ -2,11 +2,11 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
-// --- no_std core (owned by the kinematics/render helper) ---
+// --- no_std core: kinematics and the gripper model ---
 pub mod gripper;
 pub mod kinematics;
 
-// --- std: geometry, rendering (owned by the kinematics/render helper) ---
+// --- std: meshes, URDF, rendering ---
 #[cfg(feature = "std")]
 pub mod mesh;
 #[cfg(feature = "std")]
@@ -21,7 +21,7 @@ pub use mesh::{MeshError, TriMesh};
 #[cfg(feature = "std")]
 pub use render::{Camera, DrawItem, Lighting, Rasterizer, RenderError};
 
-// --- std: scene, contact, tasks, environments (owned by the scene/env helper) ---
+// --- std: scenes, contact, tasks, the environment and its state ---
 #[cfg(feature = "std")]
 pub mod api;
 #[cfg(feature = "std")]
