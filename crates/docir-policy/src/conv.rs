@@ -611,27 +611,32 @@ impl BwdArgs<'_> {
             let acc = zero();
             return (input_grad.then(Vec::new), acc.dw, acc.db);
         }
+        // Each chunk's partial sums on their own, added in chunk order: a rayon fold/reduce
+        // would add them in a tree that depends on the thread count and the scheduling.
+        let ordered = |parts: Vec<BwdAcc>| parts.into_iter().reduce(BwdAcc::merge);
         if input_grad {
             let mut dx = vec![0f32; g.n * g.img()];
-            let acc = dx
+            let parts: Vec<BwdAcc> = dx
                 .par_chunks_mut(bsz * g.img())
                 .enumerate()
-                .fold(zero, |mut acc, (ci, dxc)| {
+                .map(|(ci, dxc)| {
+                    let mut acc = zero();
                     self.chunk(ci, Some(dxc), &mut acc, par);
                     acc
                 })
-                .reduce_with(BwdAcc::merge);
-            let acc = acc.unwrap_or_else(zero);
+                .collect();
+            let acc = ordered(parts).unwrap_or_else(zero);
             (Some(dx), acc.dw, acc.db)
         } else {
-            let acc = (0..g.n_chunks())
+            let parts: Vec<BwdAcc> = (0..g.n_chunks())
                 .into_par_iter()
-                .fold(zero, |mut acc, ci| {
+                .map(|ci| {
+                    let mut acc = zero();
                     self.chunk(ci, None, &mut acc, par);
                     acc
                 })
-                .reduce_with(BwdAcc::merge)
-                .unwrap_or_else(zero);
+                .collect();
+            let acc = ordered(parts).unwrap_or_else(zero);
             (None, acc.dw, acc.db)
         }
     }

@@ -298,10 +298,13 @@ pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
             let (s, l) = g.storage_and_layout();
             if let (Storage::Cpu(CpuStorage::F32(d)), Some((a, b))) = (&*s, l.contiguous_offsets())
             {
-                total += d[a..b]
+                // Chunk sums in parallel, added in chunk order: rayon's own `sum` reduces in
+                // a tree that depends on the thread count.
+                let parts: Vec<f64> = d[a..b]
                     .par_chunks(STEP_CHUNK)
                     .map(|c| c.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>())
-                    .sum::<f64>();
+                    .collect();
+                total += parts.iter().sum::<f64>();
                 continue;
             }
         }

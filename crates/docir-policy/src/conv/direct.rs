@@ -519,12 +519,13 @@ impl Plan {
     }
 
     /// Images per parallel block: at most 2,048 output positions and 512 KiB of input (both
-    /// stay in L2 while every tile passes over them), and at least two blocks per thread.
+    /// stay in L2 while every tile passes over them). Not a function of the thread count: the
+    /// weight gradient sums the blocks' partial sums in block order, so the same blocks on 1
+    /// or 8 threads give the same gradient bit for bit.
     fn block(&self) -> usize {
         let g = &self.g;
         let by_cache = (2048 / g.p().max(1)).min((128 * 1024) / g.img().max(1));
-        let by_threads = g.n.div_ceil(2 * rayon::current_num_threads());
-        by_cache.min(by_threads).clamp(1, g.n.max(1))
+        by_cache.clamp(1, g.n.max(1))
     }
 
     /// Window corners of `nb` consecutive images, relative to the first.
