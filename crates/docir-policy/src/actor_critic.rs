@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::encoder::{default_encoder, Encoder, EncoderConfig};
 use crate::limits::{at_most, MAX_CHANNELS, MAX_IMAGE_SIDE, MAX_LAYERS, MAX_PARAMETERS, MAX_WIDTH};
-use crate::obs::{Camera, Method, ObsSpec, ObsTensors};
+use crate::obs::{CameraView, Method, ObsSpec, ObsTensors};
 use crate::{OutputComponent, PolicyError, Result};
 
 /// Dimensions of the arm action (TCP displacement).
@@ -244,10 +244,10 @@ impl PolicyConfig {
 }
 
 /// The variable prefix of a camera's encoder (`encoder.<name>.`).
-fn camera_name(cam: Camera) -> &'static str {
+fn camera_name(cam: CameraView) -> &'static str {
     match cam {
-        Camera::Base => "base",
-        Camera::Wrist => "wrist",
+        CameraView::Base => "base",
+        CameraView::Wrist => "wrist",
     }
 }
 
@@ -868,7 +868,7 @@ mod tests {
         c.encoder.in_channels = 1 << 30;
         check(&c, "encoder.in_channels = 1073741824");
         let mut c = base.clone();
-        c.obs.cameras = alloc::vec![Camera::Base; 100];
+        c.obs.cameras = alloc::vec![CameraView::Base; 100];
         check(&c, "views");
         let mut c = base.clone();
         c.proprio_hidden = usize::MAX;

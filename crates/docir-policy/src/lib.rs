@@ -28,4 +28,4 @@ pub use actor_critic::{ActionAndValue, ActorCritic, PolicyConfig};
 pub use allocator::tune_allocator;
 pub use device::device;
 pub use error::{OutputComponent, PolicyError, Result};
-pub use obs::{Camera, Method, ObsBatch, ObsEncoder, ObsSpec, ObsTensors};
+pub use obs::{CameraView, Method, ObsBatch, ObsEncoder, ObsSpec, ObsTensors};

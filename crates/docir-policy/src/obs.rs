@@ -104,21 +104,22 @@ impl FromStr for Method {
     }
 }
 
-/// A camera of the observation.
+/// Which camera's view of an observation the network reads (the robot's `Camera` trait is the
+/// device; the simulator's `PinholeCamera` the rendering model).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Camera {
+pub enum CameraView {
     /// The fixed camera near the robot base.
     Base,
     /// The camera on the gripper.
     Wrist,
 }
 
-impl Camera {
+impl CameraView {
     fn view<'a>(&self, obs: &'a Observation) -> &'a View {
         match self {
-            Camera::Base => &obs.base,
-            Camera::Wrist => &obs.wrist,
+            CameraView::Base => &obs.base,
+            CameraView::Wrist => &obs.wrist,
         }
     }
 }
@@ -130,7 +131,7 @@ pub struct ObsSpec {
     /// The representation.
     pub method: Method,
     /// The cameras, in network order.
-    pub cameras: Vec<Camera>,
+    pub cameras: Vec<CameraView>,
     /// Image width (pixels).
     pub width: usize,
     /// Image height (pixels).
@@ -152,7 +153,7 @@ impl ObsSpec {
     pub fn new(method: Method, width: usize, height: usize, num_objects: usize) -> Self {
         Self {
             method,
-            cameras: alloc::vec![Camera::Base, Camera::Wrist],
+            cameras: alloc::vec![CameraView::Base, CameraView::Wrist],
             width,
             height,
             ocr_slots: num_objects,

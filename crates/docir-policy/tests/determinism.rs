@@ -17,7 +17,7 @@ fn train(iters: u64, minibatches: usize) -> (Vec<(String, Vec<u32>)>, Vec<String
     };
     let mut spec = ObsSpec::new(Method::Docir, env.size, env.size, env.objects);
     spec.state_dim = ReachEnv::STATE_DIM;
-    spec.cameras = vec![docir_policy::obs::Camera::Base];
+    spec.cameras = vec![docir_policy::obs::CameraView::Base];
     let mut policy = PolicyConfig::new(spec);
     policy.hidden = vec![64, 64];
     policy.proprio_hidden = 32;

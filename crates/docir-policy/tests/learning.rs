@@ -23,7 +23,7 @@ fn setup(seed: u64, total: u64) -> (Ppo, EnvPool<ReachEnv>) {
     let mut spec = ObsSpec::new(method, env.size, env.size, env.objects);
     spec.state_dim = ReachEnv::STATE_DIM;
     // Both toy cameras see the same picture: one is enough.
-    spec.cameras = vec![docir_policy::obs::Camera::Base];
+    spec.cameras = vec![docir_policy::obs::CameraView::Base];
     let mut policy = PolicyConfig::new(spec);
     policy.hidden = vec![128, 128];
     policy.proprio_hidden = 64;

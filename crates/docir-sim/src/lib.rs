@@ -19,7 +19,7 @@ pub use kinematics::{IkParams, IkSolution, JointLimits, KinematicsError, PandaKi
 #[cfg(feature = "std")]
 pub use mesh::{MeshError, TriMesh};
 #[cfg(feature = "std")]
-pub use render::{Camera, DrawItem, Lighting, Rasterizer, RenderError};
+pub use render::{DrawItem, Lighting, PinholeCamera, Rasterizer, RenderError};
 
 // --- std: scenes, contact, tasks, the environment and its state ---
 #[cfg(feature = "std")]

@@ -46,7 +46,7 @@ pub enum RenderError {
 
 /// A pinhole camera.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Camera {
+pub struct PinholeCamera {
     /// Image width in pixels.
     pub width: usize,
     /// Image height in pixels.
@@ -61,7 +61,7 @@ pub struct Camera {
     pub pose: Isometry3<f32>,
 }
 
-impl Camera {
+impl PinholeCamera {
     /// Default near plane (m): small, as the wrist camera sits a few cm from objects.
     pub const DEFAULT_NEAR: f32 = 0.01;
     /// Default far plane (m).
@@ -70,14 +70,14 @@ impl Camera {
     /// A camera at `pose` with default near/far planes.
     ///
     /// # Errors
-    /// [`RenderError::InvalidCamera`] (see [`Camera::validate`]).
+    /// [`RenderError::InvalidCamera`] (see [`PinholeCamera::validate`]).
     pub fn new(
         width: usize,
         height: usize,
         fov_y: f32,
         pose: Isometry3<f32>,
     ) -> Result<Self, RenderError> {
-        let cam = Camera {
+        let cam = PinholeCamera {
             width,
             height,
             fov_y,
@@ -378,7 +378,7 @@ impl Rasterizer {
     #[allow(clippy::too_many_arguments)]
     pub fn render(
         &mut self,
-        cam: &Camera,
+        cam: &PinholeCamera,
         light: &Lighting,
         items: &[DrawItem<'_>],
         background: [u8; 3],
@@ -797,11 +797,11 @@ mod tests {
     }
 
     /// Camera at the origin looking along world +z (identity pose).
-    fn front_cam(w: usize, h: usize, fov_deg: f32) -> Camera {
-        Camera::new(w, h, fov_deg.to_radians(), Isometry3::identity()).unwrap()
+    fn front_cam(w: usize, h: usize, fov_deg: f32) -> PinholeCamera {
+        PinholeCamera::new(w, h, fov_deg.to_radians(), Isometry3::identity()).unwrap()
     }
 
-    fn render(cam: &Camera, items: &[DrawItem<'_>]) -> (Vec<u8>, Vec<u16>) {
+    fn render(cam: &PinholeCamera, items: &[DrawItem<'_>]) -> (Vec<u8>, Vec<u16>) {
         let mut rgb = vec![0u8; cam.width * cam.height * 3];
         let mut seg = vec![0u16; cam.width * cam.height];
         Rasterizer::new()
@@ -918,7 +918,7 @@ mod tests {
             vec![[0, 1, 2], [0, 2, 3]],
         )
         .unwrap();
-        let cam = Camera::look_at(
+        let cam = PinholeCamera::look_at(
             Point3::new(0.0, 0.0, 0.3),
             Point3::new(1.0, 0.0, 0.3),
             Vector3::z(),
@@ -1073,18 +1073,20 @@ mod tests {
         assert!(r
             .render(&cam, &bad_light, &[], [0; 3], 0, &mut rgb, &mut seg)
             .is_err());
-        assert!(Camera::new(0, 4, 1.0, Isometry3::identity()).is_err());
-        assert!(Camera::new(4, 4, f32::NAN, Isometry3::identity()).is_err());
+        assert!(PinholeCamera::new(0, 4, 1.0, Isometry3::identity()).is_err());
+        assert!(PinholeCamera::new(4, 4, f32::NAN, Isometry3::identity()).is_err());
         let p = Point3::new(1.0, 2.0, 3.0);
-        assert!(Camera::look_at(p, p, Vector3::z(), 1.0, 4, 4).is_err());
-        assert!(Camera::look_at(p, Point3::new(1.0, 2.0, 0.0), Vector3::z(), 1.0, 4, 4).is_err());
+        assert!(PinholeCamera::look_at(p, p, Vector3::z(), 1.0, 4, 4).is_err());
+        assert!(
+            PinholeCamera::look_at(p, Point3::new(1.0, 2.0, 0.0), Vector3::z(), 1.0, 4, 4).is_err()
+        );
     }
 
     #[test]
     fn look_at_points_the_optical_axis_at_the_target() {
         let eye = Point3::new(1.2, -0.4, 0.8);
         let target = Point3::new(0.4, 0.1, 0.0);
-        let cam = Camera::look_at(eye, target, Vector3::z(), 1.2, 64, 48).unwrap();
+        let cam = PinholeCamera::look_at(eye, target, Vector3::z(), 1.2, 64, 48).unwrap();
         let (u, v, d) = cam.project(&target).unwrap();
         assert!((u - 32.0).abs() < 1e-3 && (v - 24.0).abs() < 1e-3);
         assert!((d - (target - eye).norm()).abs() < 1e-5);
@@ -1148,8 +1150,8 @@ mod tests {
         (meshes, items, tcp)
     }
 
-    fn tabletop_cameras(w: usize, h: usize, tcp: &Isometry3<f32>) -> [Camera; 2] {
-        let base = Camera::look_at(
+    fn tabletop_cameras(w: usize, h: usize, tcp: &Isometry3<f32>) -> [PinholeCamera; 2] {
+        let base = PinholeCamera::look_at(
             Point3::new(0.05, 0.52, 0.50),
             Point3::new(0.47, 0.0, 0.0),
             Vector3::z(),
@@ -1164,7 +1166,7 @@ mod tests {
             -Vector3::x(),
         )
         .unwrap();
-        let wrist = Camera::new(w, h, 90f32.to_radians(), tcp * local).unwrap();
+        let wrist = PinholeCamera::new(w, h, 90f32.to_radians(), tcp * local).unwrap();
         [base, wrist]
     }
 

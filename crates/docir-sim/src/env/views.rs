@@ -11,7 +11,7 @@ use crate::contact::prism_points;
 use crate::error::SimError;
 use crate::gripper::GripperModel;
 use crate::mesh::{gripper_meshes, panda_link_meshes, TriMesh};
-use crate::render::{Camera, DrawItem, Lighting, Rasterizer};
+use crate::render::{DrawItem, Lighting, PinholeCamera, Rasterizer};
 use crate::scene::{
     Object, Shape, HAND_ID, LEFT_FINGER_ID, LINK_ID_BASE, RIGHT_FINGER_ID, TABLE_ID,
 };
@@ -128,11 +128,11 @@ fn camera(
     eye: [f64; 3],
     look_at: [f64; 3],
     cfg: &EnvConfig,
-) -> Option<Camera> {
+) -> Option<PinholeCamera> {
     let e = frame * Point3::from(eye);
     let t = frame * Point3::from(look_at);
     let u = frame.rotation * Vector3::from(cam.up);
-    let mut c = Camera::look_at(
+    let mut c = PinholeCamera::look_at(
         e.cast::<f32>(),
         t.cast::<f32>(),
         u.cast::<f32>(),
