@@ -302,8 +302,12 @@ fn a_check_reads_everything_and_moves_nothing() {
     let mut truth = TrueMasks::new(robot.clone());
     let before = robot.observation().proprio.ee_pos;
     // The target by its class name, as an operator or the scene gives it.
-    let name = SimScene::new(robot.clone()).object_class(obs.target).unwrap();
-    assert!(rig.check(&mut truth, &controller, Some("cube_octarine")).is_err());
+    let name = SimScene::new(robot.clone())
+        .object_class(obs.target)
+        .unwrap();
+    assert!(rig
+        .check(&mut truth, &controller, Some("cube_octarine"))
+        .is_err());
     let check = rig.check(&mut truth, &controller, Some(&name)).unwrap();
     assert!(check.inside_envelope, "{:?}", check.ee_pos);
     assert_eq!(check.views[0].0, (SIZE, SIZE));
@@ -638,7 +642,11 @@ fn true_masks_find_the_target_the_scene_names_and_refuse_others() {
     for seed in 0..4 {
         let name = scene.reset(seed).unwrap();
         let target = robot.observation().target;
-        assert_eq!(truth.target_index(&name).unwrap(), target, "seed {seed}: {name}");
+        assert_eq!(
+            truth.target_index(&name).unwrap(),
+            target,
+            "seed {seed}: {name}"
+        );
         // Another object of the episode is another index.
         let other = (0..3)
             .find(|&i| i != target && scene.object_class(i).is_some())
