@@ -1041,7 +1041,10 @@ pub fn curves(spec: &GridSpec, dir: &Path) -> Result<Vec<PathBuf>, GridError> {
         let mut rows: Vec<(String, usize, Vec<docir_policy::ppo::Metrics>)> = Vec::new();
         for k in spec.runs().into_iter().filter(|k| k.cell() == c) {
             let path = spec.run_dir(&k).join("metrics.csv");
-            if !path.exists() {
+            // A run trained with another reward is not the table's (it is set aside when the
+            // pool reaches it): left out of the figure as it is of the table.
+            let trained = exec::trained_reward(&spec.run_dir(&k).join("run.json"));
+            if !path.exists() || trained.as_deref() != Some(k.reward()) {
                 continue;
             }
             let m = docir_policy::metrics::read_metrics(&path).map_err(|e| io_err(&path, e))?;
