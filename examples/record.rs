@@ -66,6 +66,10 @@ struct Args {
     /// The per-period JSONL log of the motion (`plot_run` draws it).
     #[arg(long)]
     log: Option<PathBuf>,
+    /// Hardware: a robot state older than this is a lost link, ms (20: the controller's own
+    /// tolerance of lost 1 kHz cycles; raise it only for simulators on a loaded machine).
+    #[arg(long, default_value_t = 20)]
+    max_state_age_ms: u64,
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -181,6 +185,7 @@ fn hardware(args: &Args, cfg: EnvConfig, sweep: &Sweep) -> Result<docir::record:
                 mode: TcpMode::Set,
             },
             max_deviation_m,
+            max_state_age: core::time::Duration::from_millis(args.max_state_age_ms),
             ..FrankaConfig::default()
         },
     )?;

@@ -433,6 +433,9 @@ fn record_sweeps_the_real_arm_inside_the_envelope_and_saves_both_views() {
         .args([
             "--ignore-realtime",
             "--yes",
+            // As the episodes above: a simulator on a loaded 2-core machine misses 20 ms.
+            "--max-state-age-ms",
+            "150",
             "--heights",
             "0.25",
             "--spacing",

@@ -329,15 +329,12 @@ impl ObsBatch {
         }
     }
 
-    /// As [`ObsBatch::to_tensors`], moving the host buffers into the tensors on the CPU
-    /// instead of copying them.
+    /// The batch as network inputs on `device`: on the CPU the host buffers become the
+    /// tensors' storage (no copy), elsewhere they are uploaded.
     ///
     /// # Errors
-    /// As [`ObsBatch::to_tensors`].
+    /// Candle errors (out of device memory).
     pub fn into_tensors(self, spec: &ObsSpec, device: &Device) -> Result<ObsTensors> {
-        if !device.is_cpu() {
-            return self.to_tensors(spec, device);
-        }
         let n = self.n;
         let images = if spec.views() > 0 {
             Some(Tensor::from_vec(
@@ -374,49 +371,13 @@ impl ObsBatch {
         })
     }
 
-    /// Uploads the batch to `device` as network inputs.
+    /// Uploads the batch to `device` as network inputs (a copy; see
+    /// [`ObsBatch::into_tensors`] to move the buffers instead).
     ///
     /// # Errors
     /// Candle errors (out of device memory).
     pub fn to_tensors(&self, spec: &ObsSpec, device: &Device) -> Result<ObsTensors> {
-        let n = self.n;
-        let images = if spec.views() > 0 {
-            Some(Tensor::from_slice(
-                &self.images,
-                (
-                    n,
-                    spec.views(),
-                    spec.groups(),
-                    spec.channels(),
-                    spec.height,
-                    spec.width,
-                ),
-                device,
-            )?)
-        } else {
-            None
-        };
-        let proprio = Tensor::from_slice(&self.proprio, (n, spec.proprio_dim), device)?;
-        let target = if spec.method.uses_target_embedding() {
-            Some(Tensor::from_slice(&self.target, n, device)?)
-        } else {
-            None
-        };
-        let state = if spec.method == Method::State {
-            Some(Tensor::from_slice(
-                &self.state,
-                (n, spec.state_dim),
-                device,
-            )?)
-        } else {
-            None
-        };
-        Ok(ObsTensors {
-            images,
-            proprio,
-            target,
-            state,
-        })
+        self.clone().into_tensors(spec, device)
     }
 }
 
