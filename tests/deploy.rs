@@ -117,7 +117,7 @@ fn loop_runs_with_true_and_learned_masks_on_sim_robot() {
     let mut seg_cfg = SegmenterConfig::deploy_small(classes);
     seg_cfg.input_width = SIZE;
     seg_cfg.input_height = SIZE;
-    let segmenter = Segmenter::random(seg_cfg, 9, &Device::Cpu).unwrap();
+    let segmenter = Segmenter::random(seg_cfg.clone(), 9, &Device::Cpu).unwrap();
     let mut learned = LearnedMasks::shared(segmenter);
     let r = rig
         .episode(
@@ -126,7 +126,7 @@ fn loop_runs_with_true_and_learned_masks_on_sim_robot() {
             &mut controller,
             5,
             3,
-            false,
+            true,
             &never,
         )
         .unwrap();
@@ -135,6 +135,20 @@ fn loop_runs_with_true_and_learned_masks_on_sim_robot() {
     assert!(!r.success);
     assert!(r.fault.is_some());
     assert!(r.steps <= 3);
+    // What the policy saw is what the learned segmenter made of the captured frames (the
+    // same weights again give the same ids), not the simulator's truth; or the episode ended
+    // because those masks show no target.
+    let mut reference = LearnedMasks::shared(Segmenter::random(seg_cfg, 9, &Device::Cpu).unwrap());
+    if r.records.is_empty() {
+        let fault = r.fault.clone().unwrap_or_default();
+        assert!(fault.contains("shows no `"), "{fault}");
+    }
+    for rec in &r.records {
+        let [b, w] = reference.segment([&rec.obs.base, &rec.obs.wrist]).unwrap();
+        assert_eq!(rec.obs.base.seg, b.seg);
+        assert_eq!(rec.obs.wrist.seg, w.seg);
+        assert_eq!(rec.obs.base.seg.len(), SIZE * SIZE);
+    }
 }
 
 /// A perception that reports the target everywhere (for the mock rig).
