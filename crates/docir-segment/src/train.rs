@@ -877,8 +877,36 @@ mod tests {
         for k in 0..w * h {
             assert_eq!(u16::from(fr[k * 3] / 10), fi[k]);
         }
-        let (cr, ci) = crop(&rgb, &ids, w, h, 0.5, &mut rng);
-        assert_eq!((cr.len(), ci.len()), (rgb.len(), ids.len()));
+        // Crops zoom frame and labels alike: on four uniform quadrants (id q, red 60·q), every
+        // pixel whose 3×3 neighbourhood has one label keeps that label's colour.
+        let n = 16;
+        let qid = |x: usize, y: usize| 1 + u16::from(x >= n / 2) + 2 * u16::from(y >= n / 2);
+        let qids: Vec<u16> = (0..n * n).map(|k| qid(k % n, k / n)).collect();
+        let qrgb: Vec<u8> = qids.iter().flat_map(|&q| [60 * q as u8, 0, 0]).collect();
+        let mut zoomed = false;
+        for _ in 0..20 {
+            let (cr, ci) = crop(&qrgb, &qids, n, n, 0.5, &mut rng);
+            assert_eq!((cr.len(), ci.len()), (qrgb.len(), qids.len()));
+            zoomed |= ci != qids;
+            for y in 1..n - 1 {
+                for x in 1..n - 1 {
+                    let q = ci[y * n + x];
+                    let uniform =
+                        (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| ci[yy * n + xx] == q));
+                    if uniform {
+                        let red = i32::from(cr[(y * n + x) * 3]);
+                        assert!(
+                            (red - 60 * i32::from(q)).abs() <= 1,
+                            "({x}, {y}): {red} vs {q}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(
+            zoomed,
+            "no crop of at least half the frame changed the labels"
+        );
         for _ in 0..20 {
             let (sr, si) = shift(&rgb, &ids, w, h, 2, &mut rng);
             assert_eq!((sr.len(), si.len()), (rgb.len(), ids.len()));
