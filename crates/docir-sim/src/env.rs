@@ -35,6 +35,20 @@ pub(crate) struct EpisodeLook {
     pub pixel_noise: f64,
 }
 
+impl EpisodeLook {
+    /// The look before any domain randomisation: the configured base camera, fixed light.
+    fn nominal(cfg: &EnvConfig) -> Self {
+        EpisodeLook {
+            light_dir: [0.3, 0.2, -1.0],
+            light_intensity: 0.6,
+            ambient: 0.45,
+            base_eye: cfg.cameras.base.eye,
+            base_look_at: cfg.cameras.base.look_at,
+            pixel_noise: 0.0,
+        }
+    }
+}
+
 /// The single tabletop environment.
 pub struct SimEnv {
     cfg: EnvConfig,
@@ -123,31 +137,19 @@ impl SimEnv {
         };
         let views = views::Views::new(&cfg, &gripper)?;
         let render = cfg.render;
-        let look = EpisodeLook {
-            light_dir: [0.3, 0.2, -1.0],
-            light_intensity: 0.6,
-            ambient: 0.45,
-            base_eye: cfg.cameras.base.eye,
-            base_look_at: cfg.cameras.base.look_at,
-            pixel_noise: 0.0,
-        };
-        let state = SimState {
-            q: sol_q,
-            qd: [0.0; 7],
-            opening: gripper.max_opening,
-            grasp: None,
-            objects: Vec::new(),
-            targets: TaskTargets {
+        let look = EpisodeLook::nominal(&cfg);
+        let state = SimState::at_home(
+            &cfg,
+            sol_q,
+            gripper.max_opening,
+            Vec::new(),
+            TaskTargets {
                 task: cfg.task,
                 target: 0,
                 held_cube: None,
             },
-            steps: 0,
-            prev_action: [0.0; 4],
-            seed: 0,
-            cubes: cfg.cubes,
-            plates: cfg.plates,
-        };
+            0,
+        );
         Ok(Self {
             kin,
             gripper,
@@ -254,23 +256,18 @@ impl SimEnv {
             (None, TargetMode::Fixed) => self.cfg.fixed_target,
             (None, TargetMode::Varying) => rng.random_range(0..self.cfg.cubes),
         };
-        self.load_state(SimState {
-            q: self.home_q,
-            qd: [0.0; 7],
-            opening: self.gripper.max_opening,
-            grasp: None,
-            objects: layout.objects,
-            targets: TaskTargets {
+        self.load_state(SimState::at_home(
+            &self.cfg,
+            self.home_q,
+            self.gripper.max_opening,
+            layout.objects,
+            TaskTargets {
                 task: TaskKind::Pick,
                 target,
                 held_cube: None,
             },
-            steps: 0,
-            prev_action: [0.0; 4],
             seed,
-            cubes: self.cfg.cubes,
-            plates: self.cfg.plates,
-        });
+        ));
         Ok(())
     }
 
@@ -406,15 +403,7 @@ impl SimEnv {
 
     fn sample_look(&mut self, seed: u64) {
         let mut rng = ChaCha8Rng::seed_from_u64(scene::sub_seed(seed, 5));
-        let base = &self.cfg.cameras.base;
-        let mut look = EpisodeLook {
-            light_dir: [0.3, 0.2, -1.0],
-            light_intensity: 0.6,
-            ambient: 0.45,
-            base_eye: base.eye,
-            base_look_at: base.look_at,
-            pixel_noise: 0.0,
-        };
+        let mut look = EpisodeLook::nominal(&self.cfg);
         if let Some(d) = &self.cfg.randomisation {
             let mut u = || rng.random_range(-1.0..=1.0f64);
             for o in &mut self.state.objects {

@@ -59,3 +59,30 @@ impl GroundTruth<'_> {
         [t.x, t.y, t.z]
     }
 }
+
+impl SimState {
+    /// The state at the start of an episode: the arm at rest in `home_q`, the gripper open to
+    /// `opening`, nothing held, `objects` as laid out.
+    pub(crate) fn at_home(
+        cfg: &crate::config::EnvConfig,
+        home_q: [f64; 7],
+        opening: f64,
+        objects: Vec<Object>,
+        targets: TaskTargets,
+        seed: u64,
+    ) -> Self {
+        SimState {
+            q: home_q,
+            qd: [0.0; 7],
+            opening,
+            grasp: None,
+            objects,
+            targets,
+            steps: 0,
+            prev_action: [0.0; 4],
+            seed,
+            cubes: cfg.cubes,
+            plates: cfg.plates,
+        }
+    }
+}
