@@ -265,14 +265,8 @@ impl Encoder {
 
     /// The forward through the direct kernel, channels-last between the layers.
     fn forward_direct(&self, xs: &Tensor) -> Result<Tensor> {
-        let n = xs.dim(0)?;
         // Channels-last between the layers (the direct kernel's natural output), as one op.
-        let x = match self
-            .convs
-            .iter()
-            .map(|c| c.bias.as_ref().map(|b| (&c.weight, b, c.spec)))
-            .collect::<Option<Vec<_>>>()
-        {
+        let x = match self.stack_layers() {
             Some(layers) => conv_stack_nhwc(xs, &layers)?,
             None => {
                 let mut x = xs.clone();
@@ -284,7 +278,22 @@ impl Encoder {
                 x
             }
         };
-        // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
+        self.head(&x)
+    }
+
+    /// The convolutions as `(weight, bias, spec)` for the stacked op (`None` if one has no
+    /// bias).
+    fn stack_layers(&self) -> Option<Vec<(&Tensor, &Tensor, ConvSpec)>> {
+        self.convs
+            .iter()
+            .map(|c| c.bias.as_ref().map(|b| (&c.weight, b, c.spec)))
+            .collect()
+    }
+
+    /// `fc` + ReLU on the last channels-last map `[N, H, W, C]`: `fc` (and every checkpoint)
+    /// reads it in (c, h, w) order.
+    fn head(&self, x: &Tensor) -> Result<Tensor> {
+        let n = x.dim(0)?;
         let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
         self.fc.forward(&x)?.relu()
     }
@@ -308,18 +317,9 @@ impl Encoder {
                 cfg.width
             );
         }
-        let layers: Option<Vec<_>> = self
-            .convs
-            .iter()
-            .map(|c| c.bias.as_ref().map(|b| (&c.weight, b, c.spec)))
-            .collect();
-        match layers {
+        match self.stack_layers() {
             Some(layers) if self.direct && images.device().is_cpu() => {
-                let x = conv_stack_images(images, view, &layers)?;
-                let n = x.dim(0)?;
-                // `fc` (and every checkpoint) reads the last map in (c, h, w) order.
-                let x = x.permute((0, 3, 1, 2))?.reshape((n, ()))?;
-                self.fc.forward(&x)?.relu()
+                self.head(&conv_stack_images(images, view, &layers)?)
             }
             _ => {
                 let x = crate::obs::view_images_f32(images, view)
