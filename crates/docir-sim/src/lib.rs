@@ -46,6 +46,8 @@ pub mod state_bank;
 pub mod task;
 #[cfg(feature = "std")]
 pub mod vec_env;
+#[cfg(feature = "video")]
+pub mod video;
 
 #[cfg(feature = "std")]
 pub use config::{EnvConfig, GripperPreset, OodMode, TargetMode, TaskKind};
