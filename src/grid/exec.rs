@@ -379,14 +379,15 @@ fn expert_bank(
         render: false,
         ..EnvConfig::default()
     };
-    let env = SimEnv::new(cfg).map_err(|e| job_err(job, e))?;
-    let mut expert = docir_sim::Expert::new();
-    let (bank, tried) = collect_bank(spec, job, c, env, &mut |env, _| {
-        if env.state().steps == 0 {
-            expert = docir_sim::Expert::new();
-        }
-        Ok(expert.act(&env.ground_truth()))
-    })?;
+    let mut env = SimEnv::new(cfg).map_err(|e| job_err(job, e))?;
+    let seeds = (0..spec.bank.max_episodes as u64).map(|k| BANK_SEED_BASE + k);
+    let (bank, tried) = StateBank::from_pick_successes(
+        &mut env,
+        &mut docir_sim::Expert::new(),
+        seeds,
+        spec.bank.states,
+    )
+    .map_err(|e| job_err(job, e))?;
     save_bank(job, &bank, tried, path, "the scripted expert", log)
 }
 

@@ -506,6 +506,128 @@ pub fn graspable(kind: ObjectKind) -> bool {
     kind == ObjectKind::Cube
 }
 
+/// Moves the held object with the TCP: it is carried rigidly at its grasp offset.
+pub fn carry(objects: &mut [Object], grasp: &Grasp, tcp: &Isometry3<f64>) {
+    let pos = tcp * Point3::new(grasp.rel[0], grasp.rel[1], grasp.rel[2]);
+    objects[grasp.object].pos = [pos.x, pos.y, pos.z];
+}
+
+/// What one control step did to the fingers: the opening after it, what they hold, and the
+/// object they moved, if any (shifted while closing on it, stopped at by an ungraspable
+/// object, or dropped), which must then be separated from the others.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FingerStep {
+    /// Distance between the pads' inner faces after the step (m).
+    pub opening: f64,
+    /// The held object after the step.
+    pub grasp: Option<Grasp>,
+    /// The object the fingers moved or let go of.
+    pub moved: Option<usize>,
+}
+
+/// One step of the gripper at the TCP pose `tcp` (the arm has moved, the carried object
+/// with it): `close` narrows the opening by one step, and the first finger to reach an
+/// object between the pads pushes it towards the centre; a graspable object the fingers
+/// close on is held, anything else stops them. Opening widens by one step and drops the
+/// held object once the fingers clear it.
+pub fn gripper_step(
+    gripper: &GripperModel,
+    objects: &mut [Object],
+    tcp: Isometry3<f64>,
+    grasp: Option<Grasp>,
+    opening: f64,
+    close: bool,
+    dt: f64,
+) -> FingerStep {
+    let step_len = gripper.opening_step(dt);
+    if !close {
+        let opening = (opening + step_len).min(gripper.max_opening);
+        return match grasp {
+            Some(g) if opening > g.width + 0.002 => {
+                objects[g.object].support = Support::Table;
+                settle(objects, g.object, None);
+                FingerStep {
+                    opening,
+                    grasp: None,
+                    moved: Some(g.object),
+                }
+            }
+            _ => FingerStep {
+                opening,
+                grasp,
+                moved: None,
+            },
+        };
+    }
+    if let Some(g) = grasp {
+        return FingerStep {
+            opening: g.width,
+            grasp,
+            moved: None,
+        };
+    }
+    let new_open = (opening - step_len).max(gripper.min_opening);
+    let geom = grasp_geometry(gripper, tcp);
+    // The candidate reaching furthest out along the closing axis is touched first.
+    let first = objects_between_pads(&geom, opening, objects, 0.008)
+        .into_iter()
+        .filter(|c| objects[c.object].kind != ObjectKind::Plate)
+        .max_by(|x, y| {
+            (x.local.y.abs() + x.half_width).total_cmp(&(y.local.y.abs() + y.half_width))
+        });
+    let mut out = FingerStep {
+        opening: new_open,
+        grasp: None,
+        moved: None,
+    };
+    let Some(c) = first.filter(|c| new_open / 2.0 < c.local.y.abs() + c.half_width) else {
+        // Nothing between the pads reaches a finger yet.
+        return out;
+    };
+    let closed = new_open <= 2.0 * c.half_width + 1e-9;
+    let y_to = if closed {
+        0.0
+    } else {
+        c.local.y.signum() * (new_open / 2.0 - c.half_width)
+    };
+    let shift = tcp.rotation * Vector3::new(0.0, y_to - c.local.y, 0.0);
+    translate_with_riders(objects, c.object, shift.x, shift.y);
+    if closed {
+        // The fingers stop at the object's width, holding it or not.
+        out.opening = 2.0 * c.half_width;
+    }
+    if closed && graspable(objects[c.object].kind) {
+        let o = &mut objects[c.object];
+        let rel = tcp.inverse() * Point3::new(o.pos[0], o.pos[1], o.pos[2]);
+        o.support = Support::Held;
+        out.grasp = Some(Grasp {
+            object: c.object,
+            rel: [rel.x, rel.y, rel.z],
+            width: out.opening,
+        });
+    } else {
+        out.moved = Some(c.object);
+    }
+    out
+}
+
+/// After a step's pushes, grasp and drop: re-settles what lost its support, separates the
+/// objects in `moved` from the others and puts every free object on its support.
+pub fn settle_after_step(
+    objects: &mut [Object],
+    shapes: &[ObjectShape],
+    held: Option<usize>,
+    moved: &mut Vec<usize>,
+) {
+    settle_all(objects, held);
+    resolve_object_overlaps(objects, shapes, held, moved);
+    for i in 0..objects.len() {
+        if Some(i) != held {
+            settle(objects, i, held);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -580,6 +702,48 @@ mod tests {
         let r = robot_contacts(&[p], &mut objs, &shapes, None, true);
         assert!((r.block - 0.004).abs() < 1e-4, "{r:?}");
         assert_eq!(objs[0].pos, before);
+    }
+
+    #[test]
+    fn closing_fingers_centre_and_hold_a_cube_stop_at_a_distractor_and_drop_on_opening() {
+        let g = GripperModel::franka_hand();
+        // Approach axis down, the pads at the cube's height, the cube 12 mm off centre: the
+        // first step's closing finger reaches it.
+        let tcp = Isometry3::from_parts(
+            Translation3::new(0.4, 0.0, 0.02),
+            UnitQuaternion::from_axis_angle(&Vector3::x_axis(), core::f64::consts::PI),
+        );
+        let mut objs = vec![cube(0.4, 0.012, 0.02)];
+        let (mut opening, mut grasp) = (g.max_opening, None);
+        let mut moved = Vec::new();
+        for _ in 0..4 {
+            let f = gripper_step(&g, &mut objs, tcp, grasp, opening, true, 0.05);
+            (opening, grasp) = (f.opening, f.grasp);
+            moved.extend(f.moved);
+        }
+        let held = grasp.expect("the cube is held");
+        assert_eq!(held.object, 0);
+        assert!((opening - 0.04).abs() < 1e-12 && (held.width - 0.04).abs() < 1e-12);
+        assert!(objs[0].pos[1].abs() < 1e-9, "centred: {:?}", objs[0].pos);
+        assert_eq!(objs[0].support, Support::Held);
+        // Pushed on the way in (to be separated from others), not once it is held.
+        assert_eq!(moved, vec![0]);
+        // Opening past the held width lets go: it lands on the table.
+        objs[0].pos[2] = 0.05;
+        let f = gripper_step(&g, &mut objs, tcp, grasp, opening, false, 0.05);
+        assert_eq!((f.grasp, f.moved), (None, Some(0)));
+        assert_eq!(objs[0].support, Support::Table);
+        assert!((objs[0].pos[2] - 0.02).abs() < 1e-12);
+        // A distractor stops the fingers at its width and is not held.
+        let mut objs = vec![cube(0.4, 0.0, 0.02)];
+        objs[0].kind = ObjectKind::Distractor;
+        let (mut opening, mut grasp) = (g.max_opening, None);
+        for _ in 0..4 {
+            let f = gripper_step(&g, &mut objs, tcp, grasp, opening, true, 0.05);
+            (opening, grasp) = (f.opening, f.grasp);
+        }
+        assert_eq!(grasp, None);
+        assert!((opening - 0.04).abs() < 1e-12, "{opening}");
     }
 
     #[test]

@@ -9,14 +9,14 @@ use rand_chacha::ChaCha8Rng;
 use crate::config::{EnvConfig, TargetMode, TaskKind};
 use crate::contact::{self, Grasp, ObjectShape, Pusher};
 use crate::error::SimError;
+use crate::expert::Expert;
 use crate::gripper::GripperModel;
 use crate::kinematics::{IkParams, PandaKinematics};
 use crate::scene::{
-    self, FingerCorridor, Object, ObjectKind, Support, BACKGROUND_ID, OBJECT_ID_BASE, ROBOT_IDS,
-    TABLE_ID,
+    self, FingerCorridor, Object, Support, BACKGROUND_ID, OBJECT_ID_BASE, ROBOT_IDS, TABLE_ID,
 };
 use crate::setup::RobotSetup;
-use crate::state_bank::StateBank;
+use crate::state_bank::{self, PickEpisodes, StateBank};
 use crate::task::{self, TaskTargets};
 
 mod views;
@@ -371,26 +371,21 @@ impl SimEnv {
             self.bank = Some(bank);
             return res;
         }
-        // No bank: run the scripted expert on Pick from this seed (no rendering).
+        // No bank: the scripted expert's Pick success from one of 16 seeds derived from this
+        // one (no rendering).
         let render = self.render;
         self.render = false;
         let mut result = Err(SimError::EmptyBank);
+        let mut expert = Expert::new();
         for k in 0..16u64 {
             let s = scene::sub_seed(seed, 100 + k);
-            self.start_pick(s, fixed_cube)?;
-            let mut expert = crate::expert::Expert::new();
-            let mut ok = false;
-            for _ in 0..200 {
-                let a = expert.act(&self.ground_truth());
-                let step = self.step_inner(&a)?;
-                if step.info.success {
-                    ok = true;
+            let ok = match state_bank::pick_succeeds(self, &mut expert, s, fixed_cube, 200) {
+                Ok(ok) => ok,
+                Err(e) => {
+                    result = Err(e);
                     break;
                 }
-                if step.terminated || step.truncated {
-                    break;
-                }
-            }
+            };
             if ok && self.begin_place(s) {
                 self.state.seed = seed;
                 result = Ok(());
@@ -533,89 +528,26 @@ impl SimEnv {
             contact::robot_contacts(&pushers, &mut self.state.objects, &self.shapes, held, true);
         let mut moved = rep.moved;
         let tcp_new = self.tcp_pose(&q_new);
-        // The carried object follows the TCP rigidly.
         if let Some(g) = &grasp {
-            let pos = tcp_new * Point3::new(g.rel[0], g.rel[1], g.rel[2]);
-            self.state.objects[g.object].pos = [pos.x, pos.y, pos.z];
+            contact::carry(&mut self.state.objects, g, &tcp_new);
         }
-        // Gripper.
-        let step_len = self.gripper.opening_step(self.dt);
-        let mut grasp = grasp;
-        let mut opening = opening;
-        if a.gripper > 0.0 {
-            if let Some(g) = &grasp {
-                opening = g.width;
-            } else {
-                let new_open = (opening - step_len).max(self.gripper.min_opening);
-                let geom = contact::grasp_geometry(&self.gripper, tcp_new);
-                let cands =
-                    contact::objects_between_pads(&geom, opening, &self.state.objects, 0.008);
-                let first = cands
-                    .iter()
-                    .filter(|c| self.state.objects[c.object].kind != ObjectKind::Plate)
-                    .max_by(|x, y| {
-                        (x.local.y.abs() + x.half_width)
-                            .total_cmp(&(y.local.y.abs() + y.half_width))
-                    })
-                    .copied();
-                opening = new_open;
-                if let Some(c) = first {
-                    let reach = c.local.y.abs() + c.half_width;
-                    if new_open / 2.0 < reach {
-                        let closed = new_open <= 2.0 * c.half_width + 1e-9;
-                        let y_to = if closed {
-                            0.0
-                        } else {
-                            c.local.y.signum() * (new_open / 2.0 - c.half_width)
-                        };
-                        let shift = tcp_new.rotation * Vector3::new(0.0, y_to - c.local.y, 0.0);
-                        contact::translate_with_riders(
-                            &mut self.state.objects,
-                            c.object,
-                            shift.x,
-                            shift.y,
-                        );
-                        if closed && contact::graspable(self.state.objects[c.object].kind) {
-                            opening = 2.0 * c.half_width;
-                            let o = &mut self.state.objects[c.object];
-                            let rel = tcp_new.inverse() * Point3::new(o.pos[0], o.pos[1], o.pos[2]);
-                            o.support = Support::Held;
-                            grasp = Some(Grasp {
-                                object: c.object,
-                                rel: [rel.x, rel.y, rel.z],
-                                width: opening,
-                            });
-                        } else if closed {
-                            // Something the gripper cannot hold: the fingers stop at it.
-                            opening = 2.0 * c.half_width;
-                            if !moved.contains(&c.object) {
-                                moved.push(c.object);
-                            }
-                        } else if !moved.contains(&c.object) {
-                            moved.push(c.object);
-                        }
-                    }
-                }
-            }
-        } else {
-            opening = (opening + step_len).min(self.gripper.max_opening);
-            if let Some(g) = grasp {
-                if opening > g.width + 0.002 {
-                    grasp = None;
-                    self.state.objects[g.object].support = Support::Table;
-                    contact::settle(&mut self.state.objects, g.object, None);
-                    moved.push(g.object);
-                }
+        let fingers = contact::gripper_step(
+            &self.gripper,
+            &mut self.state.objects,
+            tcp_new,
+            grasp,
+            opening,
+            a.gripper > 0.0,
+            self.dt,
+        );
+        let (opening, grasp) = (fingers.opening, fingers.grasp);
+        if let Some(i) = fingers.moved {
+            if !moved.contains(&i) {
+                moved.push(i);
             }
         }
         let held = grasp.map(|g| g.object);
-        contact::settle_all(&mut self.state.objects, held);
-        contact::resolve_object_overlaps(&mut self.state.objects, &self.shapes, held, &mut moved);
-        for i in 0..self.state.objects.len() {
-            if Some(i) != held {
-                contact::settle(&mut self.state.objects, i, held);
-            }
-        }
+        contact::settle_after_step(&mut self.state.objects, &self.shapes, held, &mut moved);
         // Bookkeeping.
         let st = &mut self.state;
         for j in 0..7 {
@@ -769,6 +701,24 @@ impl Env for SimEnv {
     }
 
     fn step(&mut self, action: &Action) -> Result<Step, SimError> {
+        self.step_inner(action)
+    }
+}
+
+impl PickEpisodes for SimEnv {
+    fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+
+    fn start_pick(&mut self, seed: u64, cube: Option<usize>) -> Result<(), SimError> {
+        SimEnv::start_pick(self, seed, cube)
+    }
+
+    fn ground_truth(&self) -> GroundTruth<'_> {
+        SimEnv::ground_truth(self)
+    }
+
+    fn step_pick(&mut self, action: &Action) -> Result<Step, SimError> {
         self.step_inner(action)
     }
 }

@@ -1,4 +1,5 @@
-//! A bank of Pick success states on disk: the start states of Place.
+//! A bank of Pick success states on disk: the start states of Place, and how they are made
+//! ([`StateBank::from_pick_successes`]: the scripted expert on Pick episodes).
 //!
 //! JSON (serde) with a format tag and version, the scene size it was made for, and the
 //! states. Loading checks all of it, so a truncated, edited or foreign file is a
@@ -8,12 +9,67 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::api::{Action, Step};
 use crate::config::EnvConfig;
 use crate::error::SimError;
-use crate::state::SimState;
+use crate::expert::Expert;
+use crate::state::{GroundTruth, SimState};
 
 const FORMAT: &str = "docir-sim/state-bank";
 const VERSION: u32 = 1;
+
+/// What harvesting Pick successes needs of an environment ([`crate::env::SimEnv`] is one).
+/// A trait rather than the environment itself, so that the environment, which starts Place
+/// episodes from a bank, need not be imported here.
+pub trait PickEpisodes {
+    /// The environment's config (scene size and episode length).
+    fn config(&self) -> &EnvConfig;
+
+    /// Starts a Pick episode from `seed` with the arm at home; `cube` is the cube to pick
+    /// (`None`: the one the config's target mode picks). No episode look is sampled: the
+    /// state is what a bank stores.
+    ///
+    /// # Errors
+    /// Placement errors.
+    fn start_pick(&mut self, seed: u64, cube: Option<usize>) -> Result<(), SimError>;
+
+    /// The true state the expert reads.
+    fn ground_truth(&self) -> GroundTruth<'_>;
+
+    /// One control step of the episode.
+    ///
+    /// # Errors
+    /// As [`crate::api::Env::step`].
+    fn step_pick(&mut self, action: &Action) -> Result<Step, SimError>;
+}
+
+/// Runs `expert` on one Pick episode of `env` from `seed` (picking `cube`, if given) for at
+/// most `max_steps` steps. Returns whether the episode succeeded; `env` then holds the success
+/// state, the start of a Place episode.
+///
+/// # Errors
+/// As [`PickEpisodes::start_pick`] and [`PickEpisodes::step_pick`].
+pub fn pick_succeeds<E: PickEpisodes + ?Sized>(
+    env: &mut E,
+    expert: &mut Expert,
+    seed: u64,
+    cube: Option<usize>,
+    max_steps: u32,
+) -> Result<bool, SimError> {
+    env.start_pick(seed, cube)?;
+    expert.reset();
+    for _ in 0..max_steps {
+        let action = expert.act(&env.ground_truth());
+        let step = env.step_pick(&action)?;
+        if step.info.success {
+            return Ok(true);
+        }
+        if step.terminated || step.truncated {
+            return Ok(false);
+        }
+    }
+    Ok(false)
+}
 
 /// Pick success states for one scene size.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,6 +96,33 @@ impl StateBank {
             plates,
             states: Vec::new(),
         }
+    }
+
+    /// Place start states from Pick successes: runs `expert` on one Pick episode of `env` per
+    /// seed of `seeds`, in order, and keeps the state at each success, until the bank holds
+    /// `max_states`. Returns the bank (for `env`'s scene size) and the episodes run.
+    ///
+    /// # Errors
+    /// As [`pick_succeeds`]; [`SimError::StateMismatch`] if a success holds nothing.
+    pub fn from_pick_successes<E: PickEpisodes + ?Sized>(
+        env: &mut E,
+        expert: &mut Expert,
+        seeds: impl IntoIterator<Item = u64>,
+        max_states: usize,
+    ) -> Result<(Self, usize), SimError> {
+        let cfg = env.config();
+        let mut bank = Self::new(cfg.cubes, cfg.plates);
+        let mut tried = 0;
+        for seed in seeds {
+            if bank.states.len() >= max_states {
+                break;
+            }
+            tried += 1;
+            if pick_succeeds(env, expert, seed, None, u32::MAX)? {
+                bank.push(env.ground_truth().state.clone())?;
+            }
+        }
+        Ok((bank, tried))
     }
 
     /// Adds a Pick success state.

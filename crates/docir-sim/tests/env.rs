@@ -278,6 +278,43 @@ fn state_bank_round_trip_and_corrupt_files() {
 }
 
 #[test]
+fn bank_from_pick_successes_is_the_expert_harvest_of_those_seeds() {
+    // The same states, bit for bit, as resetting each seed and running the expert to the end
+    // of the episode, and only the successes (a 20-step limit makes the expert fail some).
+    let mut cfg = EnvConfig::with_scene(TaskKind::Pick, TargetMode::Varying, 3, 2);
+    cfg.render = false;
+    cfg.max_steps = 20;
+    let mut env = SimEnv::new(cfg.clone()).unwrap();
+    let mut by_hand = Vec::new();
+    for seed in 10..22 {
+        env.reset(seed).unwrap();
+        let mut ex = Expert::new();
+        loop {
+            let s = env.step(&ex.act(&env.ground_truth())).unwrap();
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        by_hand.extend(env.pick_success_state());
+    }
+    assert!(
+        !by_hand.is_empty() && by_hand.len() < 12,
+        "{}",
+        by_hand.len()
+    );
+    let mut fresh = SimEnv::new(cfg).unwrap();
+    let (bank, tried) =
+        StateBank::from_pick_successes(&mut fresh, &mut Expert::new(), 10..22, 100).unwrap();
+    assert_eq!((bank.cubes, bank.plates, tried), (3, 2, 12));
+    assert!(bank.states == by_hand);
+    // It stops once full.
+    let (bank, tried) =
+        StateBank::from_pick_successes(&mut fresh, &mut Expert::new(), 10..22, 1).unwrap();
+    assert_eq!(bank.states, by_hand[..1]);
+    assert!(tried < 12);
+}
+
+#[test]
 fn expert_solves_every_cell_on_a_few_episodes() {
     for task in [TaskKind::Pick, TaskKind::Place] {
         for target in [TargetMode::Fixed, TargetMode::Varying] {
