@@ -23,10 +23,26 @@ pub struct VitConfig {
     pub pos_grid: usize,
     /// LayerNorm epsilon (DINOv2 uses 1e-6).
     pub layer_norm_eps: f64,
-    /// Offset DINOv2 adds to the target grid when computing the interpolation scale (0.1 in
-    /// the original code, 0 in newer Hugging Face code).
-    pub interpolate_offset: f64,
+    /// How the position embedding is resized to another patch grid: bicubic with the scale
+    /// factor `(n + offset) / pos_grid` for a target of `n` patches. The original DINOv2
+    /// release uses 0.1 ([`ORIGINAL_INTERPOLATE_OFFSET`]); Hugging Face transformers resizes
+    /// to the target size, which is offset 0 ([`HUGGING_FACE_INTERPOLATE_OFFSET`]). The two
+    /// give other embeddings at every grid but the stored one, so the features match a
+    /// reference only with the offset that reference uses.
+    ///
+    /// `None` (the presets) follows the weights: a backbone read from a file gets the
+    /// offset of its naming ([`crate::NamingScheme::interpolate_offset`]); without a file
+    /// (random initialisation, a checkpoint that predates this field) it is 0.1, as before
+    /// the setting existed. A segmenter fixes the value when it is built, so its checkpoint
+    /// stores the number.
+    #[serde(default)]
+    pub interpolate_offset: Option<f64>,
 }
+
+/// The position-embedding interpolation offset of the original DINOv2 release.
+pub const ORIGINAL_INTERPOLATE_OFFSET: f64 = 0.1;
+/// The offset that reproduces Hugging Face transformers (resizing to the target size).
+pub const HUGGING_FACE_INTERPOLATE_OFFSET: f64 = 0.0;
 
 impl VitConfig {
     /// DINOv2 ViT-S/14 (`dinov2_vits14`, `facebook/dinov2-small`): depth 12, width 384, 6
@@ -40,7 +56,7 @@ impl VitConfig {
             mlp_ratio: 4.0,
             pos_grid: 37,
             layer_norm_eps: 1e-6,
-            interpolate_offset: 0.1,
+            interpolate_offset: None,
         }
     }
 
@@ -55,8 +71,23 @@ impl VitConfig {
             mlp_ratio: 4.0,
             pos_grid: 8,
             layer_norm_eps: 1e-6,
-            interpolate_offset: 0.1,
+            interpolate_offset: None,
         }
+    }
+
+    /// The same configuration with the position-embedding interpolation offset set (`Some`)
+    /// or left to follow the weights (`None`); see [`VitConfig::interpolate_offset`].
+    #[must_use]
+    pub fn with_interpolate_offset(mut self, offset: Option<f64>) -> Self {
+        self.interpolate_offset = offset;
+        self
+    }
+
+    /// The offset a model built from this configuration uses when no weight file decides it:
+    /// the configured one, else [`ORIGINAL_INTERPOLATE_OFFSET`].
+    pub fn effective_interpolate_offset(&self) -> f64 {
+        self.interpolate_offset
+            .unwrap_or(ORIGINAL_INTERPOLATE_OFFSET)
     }
 
     /// Hidden width of each block's MLP.
@@ -90,6 +121,12 @@ impl VitConfig {
                 "layer_norm_eps {} must be > 0",
                 self.layer_norm_eps
             ));
+        }
+        // Outside [0, 1) the scale factor no longer rounds down to the target grid.
+        if let Some(o) = self.interpolate_offset {
+            if !(0.0..1.0).contains(&o) {
+                return bad(format!("interpolate_offset {o} must be in [0, 1)"));
+            }
         }
         Ok(())
     }

@@ -1,5 +1,7 @@
 use std::path::PathBuf;
 
+use crate::weights::{NamingScheme, TensorProblem};
+
 /// Everything a user, a file or the device can get wrong in this crate.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -35,17 +37,17 @@ pub enum SegmentError {
     #[error("invalid configuration: {0}")]
     InvalidConfig(String),
     /// A weight file does not hold exactly the tensors the configuration needs.
-    #[error("{path}: weights do not match the configuration ({scheme} names):{details}")]
+    #[error("{path}: weights do not match the configuration ({scheme} names):{}", list_problems(.problems))]
     WeightsMismatch {
         /// The weight file.
         path: PathBuf,
         /// The naming scheme detected.
-        scheme: String,
-        /// One line per missing, extra or mis-shaped tensor.
-        details: String,
+        scheme: NamingScheme,
+        /// Every missing, unexpected and mis-shaped tensor, by name (never empty).
+        problems: Vec<TensorProblem>,
     },
-    /// A weight file uses neither the original DINOv2 nor the Hugging Face names.
-    #[error("{path}: neither original DINOv2 (`cls_token`) nor Hugging Face (`embeddings.cls_token`) tensor names found")]
+    /// A weight file uses none of the DINOv2 namings [`NamingScheme`] knows.
+    #[error("{path}: no DINOv2 tensor names found (neither the original `cls_token` nor Hugging Face's `embeddings.cls_token`)")]
     UnknownNaming {
         /// The weight file.
         path: PathBuf,
@@ -148,6 +150,21 @@ impl SegmentError {
             message: message.into(),
         }
     }
+}
+
+/// One problem a line; a long list is cut after 24 (the rest counted), since a file of
+/// another model size would otherwise print hundreds.
+fn list_problems(problems: &[TensorProblem]) -> String {
+    const SHOWN: usize = 24;
+    let mut out: String = problems
+        .iter()
+        .take(SHOWN)
+        .map(|p| format!("\n  {p}"))
+        .collect();
+    if problems.len() > SHOWN {
+        out.push_str(&format!("\n  ... and {} more", problems.len() - SHOWN));
+    }
+    out
 }
 
 /// This crate's result type.

@@ -19,7 +19,10 @@ mod viz;
 pub mod weights;
 
 pub use classes::{ClassInfo, ClassKind, ClassList};
-pub use config::{DecoderConfig, SegmenterConfig, VitConfig, IMAGENET_MEAN, IMAGENET_STD};
+pub use config::{
+    DecoderConfig, SegmenterConfig, VitConfig, HUGGING_FACE_INTERPOLATE_OFFSET, IMAGENET_MEAN,
+    IMAGENET_STD, ORIGINAL_INTERPOLATE_OFFSET,
+};
 pub use convert::{convert_masks, ConvertReport};
 pub use dataset::{
     create_dataset_dir, find_class_file, read_label, read_rgb, write_frame, write_label, write_rgb,
@@ -33,7 +36,7 @@ pub use train::{
 };
 pub use vit::{TensorMap, Vit};
 pub use viz::overlay;
-pub use weights::{load_backbone, NamingScheme};
+pub use weights::{load_backbone, read_backbone, BackboneFile, NamingScheme, TensorProblem};
 
 #[cfg(test)]
 mod tests;

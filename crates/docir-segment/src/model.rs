@@ -42,13 +42,20 @@ pub struct Segmenter {
 }
 
 impl Segmenter {
-    /// Builds a segmenter from parameters in canonical names.
+    /// Builds a segmenter from parameters in canonical names. An `interpolate_offset` left
+    /// `None` becomes 0.1 (the parameters' origin is unknown here; see
+    /// [`Segmenter::with_backbone`]), and is stored so in the configuration.
     ///
     /// # Errors
     /// [`SegmentError::InvalidConfig`] for a bad configuration or a missing or mis-shaped
     /// tensor; [`SegmentError::Mask`] if the class list does not fit an id map.
-    pub fn from_params(cfg: SegmenterConfig, params: TensorMap, device: &Device) -> Result<Self> {
+    pub fn from_params(
+        mut cfg: SegmenterConfig,
+        params: TensorMap,
+        device: &Device,
+    ) -> Result<Self> {
         cfg.validate()?;
+        cfg.backbone.interpolate_offset = Some(cfg.backbone.effective_interpolate_offset());
         let vit = Vit::new(&cfg.backbone, &params)?;
         let decoder = Decoder::new(&cfg, &params)?;
         let id_map = cfg.classes.id_map()?;
@@ -72,8 +79,11 @@ impl Segmenter {
         Self::from_params(cfg, params, device)
     }
 
-    /// A segmenter with the backbone read from a DINOv2 weight file (either naming) and a
-    /// randomly initialised decoder.
+    /// A segmenter with the backbone read from a DINOv2 weight file (any
+    /// [`crate::NamingScheme`]) and a randomly initialised decoder. The position-embedding
+    /// convention follows the file unless `cfg.backbone.interpolate_offset` sets it: offset
+    /// 0.1 for the original release's names, 0 (resize to the target size) for Hugging
+    /// Face's. [`Segmenter::save`] stores the value used.
     ///
     /// # Errors
     /// As [`weights::load_backbone`] and [`Segmenter::from_params`].
@@ -84,7 +94,12 @@ impl Segmenter {
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
-        let mut params = weights::load_backbone(backbone, &cfg.backbone, device)?;
+        let file = weights::read_backbone(backbone, &cfg.backbone, device)?;
+        let cfg = SegmenterConfig {
+            backbone: file.config_for(&cfg.backbone),
+            ..cfg
+        };
+        let mut params = file.params;
         params.extend(weights::init_params(
             &weights::decoder_specs(&cfg),
             seed,

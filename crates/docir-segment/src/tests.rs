@@ -2,7 +2,7 @@
 
 use candle_core::{Device, IndexOp, Tensor};
 
-use crate::weights::{self, backbone_specs, init_params, to_hugging_face};
+use crate::weights::{self, backbone_specs, init_params, to_hugging_face, to_scheme};
 use crate::*;
 
 pub(crate) fn tiny_vit() -> VitConfig {
@@ -14,7 +14,7 @@ pub(crate) fn tiny_vit() -> VitConfig {
         mlp_ratio: 2.0,
         pos_grid: 4,
         layer_norm_eps: 1e-6,
-        interpolate_offset: 0.1,
+        interpolate_offset: None,
     }
 }
 
@@ -178,14 +178,128 @@ fn original_and_hugging_face_files_load_to_the_same_model() {
         Tensor::zeros((1, 16), candle_core::DType::F32, &dev).unwrap(),
     );
     weights::save_safetensors(&hf, dir.join("hf.safetensors")).unwrap();
-    let a = load_backbone(dir.join("orig.safetensors"), &cfg, &dev).unwrap();
-    let b = load_backbone(dir.join("hf.safetensors"), &cfg, &dev).unwrap();
+    let v5 = to_scheme(&map, NamingScheme::Transformers5).unwrap();
+    assert!(v5.contains_key("encoder.layer.1.attention.k_proj.weight"));
+    assert!(v5.contains_key("encoder.layer.0.attention.o_proj.bias"));
+    weights::save_safetensors(&v5, dir.join("v5.safetensors")).unwrap();
+    let a = read_backbone(dir.join("orig.safetensors"), &cfg, &dev).unwrap();
+    let b = read_backbone(dir.join("hf.safetensors"), &cfg, &dev).unwrap();
+    let c = read_backbone(dir.join("v5.safetensors"), &cfg, &dev).unwrap();
+    assert_eq!(a.scheme, NamingScheme::Original);
+    assert_eq!(b.scheme, NamingScheme::HuggingFace);
+    assert_eq!(c.scheme, NamingScheme::Transformers5);
+    // One offset for all three, so only the tensors are compared here.
+    let fixed = cfg.clone().with_interpolate_offset(Some(0.1));
     let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 12), &dev).unwrap();
-    let fa = Vit::new(&cfg, &a).unwrap().features(&x, &[1]).unwrap();
-    let fb = Vit::new(&cfg, &b).unwrap().features(&x, &[1]).unwrap();
-    let f0 = Vit::new(&cfg, &map).unwrap().features(&x, &[1]).unwrap();
-    assert!(max_abs_diff(&fa[0], &fb[0]) < 1e-6);
-    assert!(max_abs_diff(&fa[0], &f0[0]) < 1e-6);
+    let feats = |m: &TensorMap| Vit::new(&fixed, m).unwrap().features(&x, &[1]).unwrap();
+    let f0 = feats(&map);
+    for f in [feats(&a.params), feats(&b.params), feats(&c.params)] {
+        assert!(max_abs_diff(&f[0], &f0[0]) < 1e-6);
+    }
+}
+
+#[test]
+fn interpolation_offset_follows_the_weights_unless_set() {
+    let dev = Device::Cpu;
+    let cfg = tiny_config();
+    let map = init_params(&backbone_specs(&cfg.backbone), 12, &dev).unwrap();
+    let dir = tmp_dir("offset");
+    let files = [
+        ("orig", map.clone(), 0.1),
+        ("hf", to_hugging_face(&map).unwrap(), 0.0),
+        (
+            "v5",
+            to_scheme(&map, NamingScheme::Transformers5).unwrap(),
+            0.0,
+        ),
+    ];
+    for (name, tensors, want) in &files {
+        let path = dir.join(format!("{name}.safetensors"));
+        weights::save_safetensors(tensors, &path).unwrap();
+        let s = Segmenter::with_backbone(cfg.clone(), &path, 0, &dev).unwrap();
+        assert_eq!(
+            s.config().backbone.interpolate_offset,
+            Some(*want),
+            "{name}"
+        );
+        assert_eq!(s.backbone().config().interpolate_offset, Some(*want));
+        let v = Vit::load(&cfg.backbone, &path, &dev).unwrap();
+        assert_eq!(v.config().interpolate_offset, Some(*want), "{name}");
+        // A value in the configuration wins over the file's.
+        let forced = SegmenterConfig {
+            backbone: cfg.backbone.clone().with_interpolate_offset(Some(0.25)),
+            ..cfg.clone()
+        };
+        let s = Segmenter::with_backbone(forced, &path, 0, &dev).unwrap();
+        assert_eq!(s.config().backbone.interpolate_offset, Some(0.25));
+    }
+    // Off the stored grid the two conventions give other embeddings, so the setting matters.
+    let orig = Vit::new(
+        &cfg.backbone.clone().with_interpolate_offset(Some(0.1)),
+        &map,
+    )
+    .unwrap();
+    let hf = Vit::new(
+        &cfg.backbone.clone().with_interpolate_offset(Some(0.0)),
+        &map,
+    )
+    .unwrap();
+    let d = max_abs_diff(
+        &orig.interpolate_pos_embed(3, 6).unwrap(),
+        &hf.interpolate_pos_embed(3, 6).unwrap(),
+    );
+    assert!(d > 1e-3, "{d}");
+    // Without a file the offset is the one before the setting existed.
+    let r = Segmenter::random(cfg.clone(), 1, &dev).unwrap();
+    assert_eq!(r.config().backbone.interpolate_offset, Some(0.1));
+    let bad = cfg.backbone.clone().with_interpolate_offset(Some(1.5));
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("interpolate_offset"));
+}
+
+#[test]
+fn checkpoints_store_the_offset_and_old_ones_keep_theirs() {
+    let dev = Device::Cpu;
+    let cfg = tiny_config();
+    let dir = tmp_dir("ckpt-offset");
+    let map = init_params(&backbone_specs(&cfg.backbone), 13, &dev).unwrap();
+    let hf = dir.join("hf.safetensors");
+    weights::save_safetensors(&to_hugging_face(&map).unwrap(), &hf).unwrap();
+    let s = Segmenter::with_backbone(cfg.clone(), &hf, 0, &dev).unwrap();
+    let ck = dir.join("ck");
+    s.save(&ck).unwrap();
+    let text = std::fs::read_to_string(ck.join(CONFIG_FILE)).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(
+        json["backbone"]["interpolate_offset"],
+        serde_json::json!(0.0)
+    );
+    let t = Segmenter::load(&ck, &dev).unwrap();
+    assert_eq!(t.config().backbone.interpolate_offset, Some(0.0));
+    // A 3x6 patch grid is not the stored 4x4 one, so the features change if the offset does.
+    let x = Tensor::randn(0f32, 1.0, (1, 3, 12, 24), &dev).unwrap();
+    let grid = |m: &Segmenter| m.features(&x).unwrap().remove(1);
+    assert!(max_abs_diff(&grid(&s), &grid(&t)) == 0.0);
+    // A checkpoint written before the field existed has none: it loads with offset 0.1.
+    let mut old = json.clone();
+    old["backbone"]
+        .as_object_mut()
+        .unwrap()
+        .remove("interpolate_offset");
+    std::fs::write(ck.join(CONFIG_FILE), old.to_string()).unwrap();
+    let u = Segmenter::load(&ck, &dev).unwrap();
+    assert_eq!(u.config().backbone.interpolate_offset, Some(0.1));
+    let before = Vit::new(
+        &cfg.backbone.clone().with_interpolate_offset(Some(0.1)),
+        &u.params().clone(),
+    )
+    .unwrap();
+    let xb = before.features(&x, &[1]).unwrap();
+    assert!(max_abs_diff(&xb[0], &grid(&u)) == 0.0);
+    assert!(max_abs_diff(&grid(&u), &grid(&t)) > 1e-4);
 }
 
 #[test]
@@ -205,7 +319,29 @@ fn mismatched_weight_files_name_the_tensors() {
     );
     let p = dir.join("bad.safetensors");
     weights::save_safetensors(&map, &p).unwrap();
-    let e = load_backbone(&p, &cfg, &dev).unwrap_err().to_string();
+    let err = load_backbone(&p, &cfg, &dev).unwrap_err();
+    let SegmentError::WeightsMismatch {
+        scheme, problems, ..
+    } = &err
+    else {
+        panic!("{err}");
+    };
+    assert_eq!(*scheme, NamingScheme::Original);
+    assert!(problems.contains(&TensorProblem::Missing {
+        name: "blocks.1.mlp.fc2.bias".into(),
+        expected: vec![16],
+    }));
+    assert!(problems.contains(&TensorProblem::MisShaped {
+        name: "blocks.0.ls1.gamma".into(),
+        found: vec![7],
+        expected: vec![16],
+    }));
+    assert!(problems.contains(&TensorProblem::Unexpected {
+        name: "surprise".into(),
+        shape: vec![2],
+    }));
+    assert_eq!(problems.len(), 3);
+    let e = err.to_string();
     assert!(e.contains("bad.safetensors"), "{e}");
     assert!(e.contains("missing `blocks.1.mlp.fc2.bias`"), "{e}");
     assert!(e.contains("mis-shaped `blocks.0.ls1.gamma`: [7]"), "{e}");
@@ -219,6 +355,32 @@ fn mismatched_weight_files_name_the_tensors() {
     assert!(
         e.contains("missing `encoder.layer.0.attention.attention.query.weight`"),
         "{e}"
+    );
+    // transformers >= 5 names with the key projection missing and a legacy name mixed in.
+    let mut v5 = to_scheme(
+        &init_params(&backbone_specs(&cfg), 5, &dev).unwrap(),
+        NamingScheme::Transformers5,
+    )
+    .unwrap();
+    let k = v5.remove("encoder.layer.1.attention.k_proj.bias").unwrap();
+    v5.insert("encoder.layer.1.attention.attention.key.bias".into(), k);
+    let p = dir.join("badv5.safetensors");
+    weights::save_safetensors(&v5, &p).unwrap();
+    let err = load_backbone(&p, &cfg, &dev).unwrap_err();
+    let SegmentError::WeightsMismatch {
+        scheme, problems, ..
+    } = &err
+    else {
+        panic!("{err}");
+    };
+    assert_eq!(*scheme, NamingScheme::Transformers5);
+    let names: Vec<&str> = problems.iter().map(TensorProblem::name).collect();
+    assert_eq!(
+        names,
+        [
+            "encoder.layer.1.attention.k_proj.bias",
+            "encoder.layer.1.attention.attention.key.bias"
+        ]
     );
     // A deeper configuration than the file.
     let deeper = VitConfig {

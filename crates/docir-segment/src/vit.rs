@@ -289,7 +289,9 @@ pub struct Vit {
 }
 
 impl Vit {
-    /// Builds the model from tensors in canonical names (see [`crate::weights`]).
+    /// Builds the model from tensors in canonical names (see [`crate::weights`]). Nothing says
+    /// where the tensors come from, so an `interpolate_offset` left `None` is 0.1; [`Vit::load`]
+    /// follows a file's naming instead.
     ///
     /// # Errors
     /// [`SegmentError::InvalidConfig`] for a bad configuration or a missing or mis-shaped
@@ -302,17 +304,35 @@ impl Vit {
         let blocks = (0..cfg.depth)
             .map(|i| Block::new(map, i, cfg))
             .collect::<Result<Vec<_>>>()?;
+        let norm = Norm::new(map, "norm", d, cfg.layer_norm_eps)?;
+        let mut cfg = cfg.clone();
+        cfg.interpolate_offset = Some(cfg.effective_interpolate_offset());
         Ok(Self {
-            cfg: cfg.clone(),
+            cfg,
             patch_w: take(map, "patch_embed.proj.weight", &[d, 3, p, p])?,
             patch_b: take(map, "patch_embed.proj.bias", &[d])?,
             cls_token: take(map, "cls_token", &[1, 1, d])?,
             pos_embed: take(map, "pos_embed", &[1, 1 + m * m, d])?,
             blocks,
-            norm: Norm::new(map, "norm", d, cfg.layer_norm_eps)?,
+            norm,
             pos_cache: Mutex::new(Vec::new()),
             fused: true,
         })
+    }
+
+    /// Reads a DINOv2 weight file (any [`crate::NamingScheme`]) and builds the model; an
+    /// `interpolate_offset` left `None` follows the file's naming (see
+    /// [`VitConfig::interpolate_offset`]), and [`Vit::config`] shows the value used.
+    ///
+    /// # Errors
+    /// As [`crate::weights::read_backbone`] and [`Vit::new`].
+    pub fn load(
+        cfg: &VitConfig,
+        path: impl AsRef<std::path::Path>,
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let file = crate::weights::read_backbone(path, cfg, dev)?;
+        Self::new(&file.config_for(cfg), &file.params)
     }
 
     /// Whether inference on the CPU takes the fused kernels of [`crate::vit`] (layer norm,
@@ -352,7 +372,7 @@ impl Vit {
         }
         let d = self.cfg.embed_dim;
         let dev = self.pos_embed.device();
-        let off = self.cfg.interpolate_offset;
+        let off = self.cfg.effective_interpolate_offset();
         let rm = interp::matrix(
             interp::bicubic_weights(rows, m, m as f64 / (rows as f64 + off)),
             rows,

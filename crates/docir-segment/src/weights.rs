@@ -165,13 +165,32 @@ pub fn init_params(specs: &[ParamSpec], seed: u64, dev: &Device) -> Result<Tenso
 
 /// Tensor naming of a DINOv2 weight file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum NamingScheme {
     /// `facebookresearch/dinov2` (`cls_token`, `blocks.0.attn.qkv.weight`, ...), as in
     /// candle's `dinov2_vits14.safetensors`.
     Original,
     /// Hugging Face `transformers` (`embeddings.cls_token`,
-    /// `encoder.layer.0.attention.attention.query.weight`, ...), as in `facebook/dinov2-small`.
+    /// `encoder.layer.0.attention.attention.query.weight`, ...), as in `facebook/dinov2-small`
+    /// and in every file `save_pretrained` writes, also from transformers 5.
     HuggingFace,
+    /// The module names of transformers ≥ 5 (`encoder.layer.0.attention.q_proj.weight`,
+    /// `...attention.o_proj.weight`; the rest as [`NamingScheme::HuggingFace`]), which a file
+    /// written straight from the model's `state_dict()` carries.
+    Transformers5,
+}
+
+impl NamingScheme {
+    /// The position-embedding interpolation offset of the code these weights come from: 0.1
+    /// for the original release, 0 for transformers (which resizes to the target size).
+    pub fn interpolate_offset(self) -> f64 {
+        match self {
+            Self::Original => crate::config::ORIGINAL_INTERPOLATE_OFFSET,
+            Self::HuggingFace | Self::Transformers5 => {
+                crate::config::HUGGING_FACE_INTERPOLATE_OFFSET
+            }
+        }
+    }
 }
 
 impl core::fmt::Display for NamingScheme {
@@ -179,7 +198,65 @@ impl core::fmt::Display for NamingScheme {
         f.write_str(match self {
             Self::Original => "original DINOv2",
             Self::HuggingFace => "Hugging Face",
+            Self::Transformers5 => "Hugging Face transformers >= 5 module",
         })
+    }
+}
+
+/// One way a weight file differs from what the configuration needs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum TensorProblem {
+    /// A tensor the configuration needs is not in the file.
+    Missing {
+        /// Its name in the file's naming.
+        name: String,
+        /// The shape it should have.
+        expected: Vec<usize>,
+    },
+    /// The file holds a tensor the configuration has no place for.
+    Unexpected {
+        /// Its name.
+        name: String,
+        /// Its shape in the file.
+        shape: Vec<usize>,
+    },
+    /// A tensor has another shape than the configuration needs.
+    MisShaped {
+        /// Its name.
+        name: String,
+        /// Its shape in the file.
+        found: Vec<usize>,
+        /// The shape the configuration needs.
+        expected: Vec<usize>,
+    },
+}
+
+impl TensorProblem {
+    /// The tensor's name (in the file's naming).
+    pub fn name(&self) -> &str {
+        match self {
+            Self::Missing { name, .. }
+            | Self::Unexpected { name, .. }
+            | Self::MisShaped { name, .. } => name,
+        }
+    }
+}
+
+impl core::fmt::Display for TensorProblem {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::Missing { name, expected } => write!(f, "missing `{name}` {expected:?}"),
+            Self::Unexpected { name, shape } => write!(f, "extra `{name}` {shape:?}"),
+            Self::MisShaped {
+                name,
+                found,
+                expected,
+            } => write!(
+                f,
+                "mis-shaped `{name}`: {found:?} in the file, {expected:?} expected"
+            ),
+        }
     }
 }
 
@@ -187,14 +264,19 @@ impl core::fmt::Display for NamingScheme {
 fn ignorable(scheme: NamingScheme, name: &str) -> bool {
     match scheme {
         NamingScheme::Original => name == "mask_token" || name.starts_with("head."),
-        NamingScheme::HuggingFace => {
+        NamingScheme::HuggingFace | NamingScheme::Transformers5 => {
             name == "embeddings.mask_token" || name.starts_with("classifier.")
         }
     }
 }
 
-/// The Hugging Face name(s) of a canonical backbone tensor; `qkv` splits into three.
-fn hf_names(canonical: &str) -> Vec<String> {
+/// The name(s) of a canonical backbone tensor in `scheme`; `qkv` splits into three in both
+/// Hugging Face namings.
+fn scheme_names(canonical: &str, scheme: NamingScheme) -> Vec<String> {
+    if scheme == NamingScheme::Original {
+        return vec![canonical.to_string()];
+    }
+    let v5 = scheme == NamingScheme::Transformers5;
     let fixed = match canonical {
         "cls_token" => Some("embeddings.cls_token"),
         "pos_embed" => Some("embeddings.position_embeddings"),
@@ -212,38 +294,42 @@ fn hf_names(canonical: &str) -> Vec<String> {
     };
     let (i, tail) = rest.split_once('.').unwrap_or((rest, ""));
     let l = format!("encoder.layer.{i}");
-    match tail {
-        "attn.qkv.weight" | "attn.qkv.bias" => {
-            let wb = if tail.ends_with("weight") {
-                "weight"
-            } else {
-                "bias"
-            };
-            ["query", "key", "value"]
-                .iter()
-                .map(|q| format!("{l}.attention.attention.{q}.{wb}"))
-                .collect()
-        }
-        "attn.proj.weight" => vec![format!("{l}.attention.output.dense.weight")],
-        "attn.proj.bias" => vec![format!("{l}.attention.output.dense.bias")],
-        "ls1.gamma" => vec![format!("{l}.layer_scale1.lambda1")],
-        "ls2.gamma" => vec![format!("{l}.layer_scale2.lambda1")],
-        other => vec![format!("{l}.{other}")],
+    let (module, wb) = match tail.rsplit_once('.') {
+        Some((m, wb @ ("weight" | "bias"))) => (m, wb),
+        _ => (tail, ""),
+    };
+    match (module, v5) {
+        ("attn.qkv", false) => ["query", "key", "value"]
+            .iter()
+            .map(|q| format!("{l}.attention.attention.{q}.{wb}"))
+            .collect(),
+        ("attn.qkv", true) => ["q_proj", "k_proj", "v_proj"]
+            .iter()
+            .map(|q| format!("{l}.attention.{q}.{wb}"))
+            .collect(),
+        ("attn.proj", false) => vec![format!("{l}.attention.output.dense.{wb}")],
+        ("attn.proj", true) => vec![format!("{l}.attention.o_proj.{wb}")],
+        _ => match tail {
+            "ls1.gamma" => vec![format!("{l}.layer_scale1.lambda1")],
+            "ls2.gamma" => vec![format!("{l}.layer_scale2.lambda1")],
+            other => vec![format!("{l}.{other}")],
+        },
     }
 }
 
-/// Renames canonical backbone tensors to the Hugging Face scheme (splitting `qkv`).
+/// Renames canonical backbone tensors to `scheme` (splitting `qkv` for both Hugging Face
+/// namings).
 ///
 /// # Errors
 /// Tensor errors only.
-pub fn to_hugging_face(map: &TensorMap) -> Result<TensorMap> {
+pub fn to_scheme(map: &TensorMap, scheme: NamingScheme) -> Result<TensorMap> {
     let mut out = HashMap::new();
     for (name, t) in map {
-        let names = hf_names(name);
-        if names.len() == 1 {
-            out.insert(names[0].clone(), t.clone());
+        let names = scheme_names(name, scheme);
+        if let [only] = names.as_slice() {
+            out.insert(only.clone(), t.clone());
         } else {
-            let part = t.dim(0)? / 3;
+            let part = t.dim(0)? / names.len();
             for (k, n) in names.into_iter().enumerate() {
                 out.insert(n, t.narrow(0, k * part, part)?.contiguous()?);
             }
@@ -252,21 +338,24 @@ pub fn to_hugging_face(map: &TensorMap) -> Result<TensorMap> {
     Ok(out)
 }
 
+/// Renames canonical backbone tensors to the Hugging Face scheme (splitting `qkv`).
+///
+/// # Errors
+/// Tensor errors only.
+pub fn to_hugging_face(map: &TensorMap) -> Result<TensorMap> {
+    to_scheme(map, NamingScheme::HuggingFace)
+}
+
 fn expect_in_scheme(specs: &[ParamSpec], scheme: NamingScheme) -> BTreeMap<String, Vec<usize>> {
     let mut want = BTreeMap::new();
     for s in specs {
-        match scheme {
-            NamingScheme::Original => {
-                want.insert(s.name.clone(), s.shape.clone());
-            }
-            NamingScheme::HuggingFace => {
-                let names = hf_names(&s.name);
-                let mut shape = s.shape.clone();
-                shape[0] /= names.len();
-                for n in names {
-                    want.insert(n, shape.clone());
-                }
-            }
+        let names = scheme_names(&s.name, scheme);
+        let mut shape = s.shape.clone();
+        if let Some(first) = shape.first_mut() {
+            *first /= names.len();
+        }
+        for n in names {
+            want.insert(n, shape.clone());
         }
     }
     want
@@ -281,37 +370,37 @@ fn check_names(
     want: &BTreeMap<String, Vec<usize>>,
     allow_ignorable: bool,
 ) -> Result<()> {
-    let mut lines = Vec::new();
+    let mut problems = Vec::new();
     for (n, shape) in want {
         match file.get(n) {
-            None => lines.push(format!("missing `{n}` {shape:?}")),
-            Some(t) if t.dims() != shape.as_slice() => lines.push(format!(
-                "mis-shaped `{n}`: {:?} in the file, {shape:?} expected",
-                t.dims()
-            )),
+            None => problems.push(TensorProblem::Missing {
+                name: n.clone(),
+                expected: shape.clone(),
+            }),
+            Some(t) if t.dims() != shape.as_slice() => problems.push(TensorProblem::MisShaped {
+                name: n.clone(),
+                found: t.dims().to_vec(),
+                expected: shape.clone(),
+            }),
             Some(_) => {}
         }
     }
-    let mut extra: Vec<&String> = file
-        .keys()
-        .filter(|n| !(want.contains_key(*n) || (allow_ignorable && ignorable(scheme, n))))
+    let mut extra: Vec<(&String, &Tensor)> = file
+        .iter()
+        .filter(|(n, _)| !(want.contains_key(*n) || (allow_ignorable && ignorable(scheme, n))))
         .collect();
-    extra.sort();
-    for n in extra {
-        lines.push(format!("extra `{n}` {:?}", file[n].dims()));
-    }
-    if lines.is_empty() {
+    extra.sort_by_key(|(n, _)| *n);
+    problems.extend(extra.into_iter().map(|(n, t)| TensorProblem::Unexpected {
+        name: n.clone(),
+        shape: t.dims().to_vec(),
+    }));
+    if problems.is_empty() {
         return Ok(());
-    }
-    let total = lines.len();
-    let mut details: String = lines.iter().take(24).map(|l| format!("\n  {l}")).collect();
-    if total > 24 {
-        details.push_str(&format!("\n  ... and {} more", total - 24));
     }
     Err(SegmentError::WeightsMismatch {
         path: path.to_path_buf(),
-        scheme: scheme.to_string(),
-        details,
+        scheme,
+        problems,
     })
 }
 
@@ -334,10 +423,18 @@ pub fn read_safetensors(path: &Path, dev: &Device) -> Result<TensorMap> {
 }
 
 /// Detects the naming scheme of a DINOv2 tensor table (a `dinov2.` prefix, as in
-/// `Dinov2ForImageClassification`, is stripped first).
+/// `Dinov2ForImageClassification`, is stripped first). A Hugging Face table with any
+/// `attention.q_proj` / `attention.o_proj` tensor is [`NamingScheme::Transformers5`].
 pub fn detect_scheme(map: &TensorMap) -> Option<NamingScheme> {
     if map.contains_key("embeddings.cls_token") || map.contains_key("dinov2.embeddings.cls_token") {
-        Some(NamingScheme::HuggingFace)
+        let v5 = map.keys().any(|k| {
+            k.starts_with("encoder.layer.") || k.starts_with("dinov2.encoder.layer.")
+        } && (k.contains(".attention.q_proj.") || k.contains(".attention.o_proj.")));
+        Some(if v5 {
+            NamingScheme::Transformers5
+        } else {
+            NamingScheme::HuggingFace
+        })
     } else if map.contains_key("cls_token") {
         Some(NamingScheme::Original)
     } else {
@@ -345,8 +442,30 @@ pub fn detect_scheme(map: &TensorMap) -> Option<NamingScheme> {
     }
 }
 
-/// Loads DINOv2 backbone weights (either naming) from a local safetensors file, checks they
-/// match `cfg` exactly, and returns them in canonical names. Nothing is downloaded.
+/// Backbone tensors read from a DINOv2 weight file, in canonical names, with the naming the
+/// file used (which decides the position-embedding convention).
+#[derive(Debug, Clone)]
+pub struct BackboneFile {
+    /// The tensors in canonical (original DINOv2) names.
+    pub params: TensorMap,
+    /// The file's naming.
+    pub scheme: NamingScheme,
+}
+
+impl BackboneFile {
+    /// `cfg` with the interpolation offset decided: kept when set, else the one of the
+    /// file's naming ([`NamingScheme::interpolate_offset`]).
+    pub fn config_for(&self, cfg: &VitConfig) -> VitConfig {
+        let mut cfg = cfg.clone();
+        cfg.interpolate_offset
+            .get_or_insert(self.scheme.interpolate_offset());
+        cfg
+    }
+}
+
+/// Reads DINOv2 backbone weights (any [`NamingScheme`]) from a local safetensors file,
+/// checks they match `cfg` exactly, and returns them in canonical names with the naming
+/// found. Nothing is downloaded.
 ///
 /// The mask token and an ImageNet classifier head, when present, are ignored; every other
 /// unexpected tensor is an error.
@@ -354,14 +473,18 @@ pub fn detect_scheme(map: &TensorMap) -> Option<NamingScheme> {
 /// # Errors
 /// [`SegmentError::UnknownNaming`], [`SegmentError::WeightsMismatch`] listing each missing,
 /// extra or mis-shaped tensor, or a read error naming the file.
-pub fn load_backbone(path: impl AsRef<Path>, cfg: &VitConfig, dev: &Device) -> Result<TensorMap> {
+pub fn read_backbone(
+    path: impl AsRef<Path>,
+    cfg: &VitConfig,
+    dev: &Device,
+) -> Result<BackboneFile> {
     let path = path.as_ref();
     cfg.validate()?;
     let mut file = read_safetensors(path, dev)?;
     let scheme = detect_scheme(&file).ok_or_else(|| SegmentError::UnknownNaming {
         path: path.to_path_buf(),
     })?;
-    if scheme == NamingScheme::HuggingFace && file.contains_key("dinov2.embeddings.cls_token") {
+    if scheme != NamingScheme::Original && file.contains_key("dinov2.embeddings.cls_token") {
         file = file
             .into_iter()
             .map(|(k, v)| match k.strip_prefix("dinov2.") {
@@ -373,23 +496,42 @@ pub fn load_backbone(path: impl AsRef<Path>, cfg: &VitConfig, dev: &Device) -> R
     let specs = backbone_specs(cfg);
     let want = expect_in_scheme(&specs, scheme);
     check_names(path, scheme, &file, &want, true)?;
-    let mut out = HashMap::new();
+    let mut params = HashMap::new();
     for s in &specs {
-        let t = match scheme {
-            NamingScheme::Original => file[&s.name].clone(),
-            NamingScheme::HuggingFace => {
-                let parts: Vec<Tensor> =
-                    hf_names(&s.name).iter().map(|n| file[n].clone()).collect();
-                if parts.len() == 1 {
-                    parts[0].clone()
-                } else {
-                    Tensor::cat(&parts, 0)?
-                }
-            }
+        let names = scheme_names(&s.name, scheme);
+        let mut parts = Vec::with_capacity(names.len());
+        for n in names {
+            // Checked above; a miss here would be a naming bug, reported as the file's.
+            let t = file
+                .remove(&n)
+                .ok_or_else(|| SegmentError::WeightsMismatch {
+                    path: path.to_path_buf(),
+                    scheme,
+                    problems: vec![TensorProblem::Missing {
+                        name: n.clone(),
+                        expected: s.shape.clone(),
+                    }],
+                })?;
+            parts.push(t);
+        }
+        let t = match parts.as_slice() {
+            [only] => only.clone(),
+            _ => Tensor::cat(&parts, 0)?,
         };
-        out.insert(s.name.clone(), t);
+        params.insert(s.name.clone(), t);
     }
-    Ok(out)
+    Ok(BackboneFile { params, scheme })
+}
+
+/// [`read_backbone`] without the naming: the tensors alone. A model built from them with a
+/// configuration whose `interpolate_offset` is `None` uses 0.1, whatever the file's
+/// naming; [`read_backbone`] + [`BackboneFile::config_for`] (or [`crate::Vit::load`],
+/// [`crate::Segmenter::with_backbone`]) follow the file.
+///
+/// # Errors
+/// As [`read_backbone`].
+pub fn load_backbone(path: impl AsRef<Path>, cfg: &VitConfig, dev: &Device) -> Result<TensorMap> {
+    Ok(read_backbone(path, cfg, dev)?.params)
 }
 
 /// Loads a full segmenter parameter file (canonical names) and checks it holds exactly the
