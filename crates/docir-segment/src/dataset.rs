@@ -22,7 +22,7 @@ pub const CLASS_FILES: [&str; 3] = ["classes.toml", "classes.json", "classes.txt
 
 /// One labelled frame.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Frame {
+pub struct LabelledFrame {
     /// File stem shared by the image and its label.
     pub name: String,
     /// RGB u8, HWC row-major.
@@ -43,7 +43,7 @@ pub struct Dataset {
     /// Frame height.
     pub height: usize,
     /// Frames sorted by name.
-    pub frames: Vec<Frame>,
+    pub frames: Vec<LabelledFrame>,
 }
 
 /// Finds the class list file of a dataset folder.
@@ -286,7 +286,7 @@ impl Dataset {
                 }
                 cls.push(c);
             }
-            frames.push(Frame {
+            frames.push(LabelledFrame {
                 name: stem,
                 rgb,
                 classes: cls,

@@ -26,7 +26,7 @@ pub use config::{
 pub use convert::{convert_masks, ConvertReport};
 pub use dataset::{
     create_dataset_dir, find_class_file, read_label, read_rgb, write_frame, write_label, write_rgb,
-    Dataset, Frame, CLASS_FILES, IMAGES_DIR, LABELS_DIR,
+    Dataset, LabelledFrame, CLASS_FILES, IMAGES_DIR, LABELS_DIR,
 };
 pub use error::{Result, SegmentError};
 pub use metrics::{Confusion, EvalReport};

@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{Dataset, Frame};
+use crate::dataset::{Dataset, LabelledFrame};
 use crate::error::{Result, SegmentError};
 use crate::interp;
 use crate::metrics::{Confusion, EvalReport};
@@ -540,7 +540,7 @@ pub fn finetune(
             let mut targets: Vec<u32> = Vec::with_capacity(chunk.len() * w * h);
             let mut flips = Vec::with_capacity(chunk.len());
             for &k in chunk {
-                let f: &Frame = &tds.frames[tidx[k]];
+                let f: &LabelledFrame = &tds.frames[tidx[k]];
                 let flip = cfg.augment.flip && rng.random::<bool>();
                 let (mut rgb, mut ids) = if flip {
                     (flip_rgb(&f.rgb, w, h), flip_ids(&f.classes, w, h))
