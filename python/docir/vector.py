@@ -79,15 +79,10 @@ class DocirVectorEnv(gym.vector.VectorEnv):
         """Gymnasium's vector info layout: every key has a boolean mask ``_key``."""
         out = {}
         finals = infos.pop("final_obs")
-        interest = infos.pop("interest")
         every = np.ones(self.num_envs, dtype=bool)
         for key, value in infos.items():
             out[key] = value
             out[f"_{key}"] = every
-        out["interest"] = np.empty(self.num_envs, dtype=object)
-        for i, v in enumerate(interest):
-            out["interest"][i] = v
-        out["_interest"] = every
         if finals:
             final_obs = np.full(self.num_envs, None, dtype=object)
             mask = np.zeros(self.num_envs, dtype=bool)

@@ -63,7 +63,8 @@ def test_ocr_gives_one_slot_per_object_and_flat_the_image(scene):
 def test_a_batch_is_the_stack_of_its_rows():
     envs = docir.DocirVectorEnv(num_envs=3, cubes=3, plates=2)
     obs, infos = envs.reset(seed=2)
-    interest = list(infos["interest"])
+    interest = infos["interest"].tolist()
+    assert infos["interest"].shape == (3, 1)
     batch = docir.mask(obs["wrist_rgb"], obs["wrist_seg"], envs.id_map, interest)
     assert batch.shape == (3, 3, 4, 64, 64)
     for i in range(3):

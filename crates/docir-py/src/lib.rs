@@ -99,7 +99,10 @@ fn obs_dict<'py>(py: Python<'py>, obs: &Observation) -> PyResult<Bound<'py, PyDi
         }
     }
     d.set_item("proprio", PyArray1::from_vec(py, obs.proprio.to_vec()))?;
-    d.set_item("state", PyArray1::from_slice(py, &obs.state))?;
+    d.set_item(
+        "state",
+        PyArray1::from_slice(py, obs.state.as_deref().unwrap_or_default()),
+    )?;
     d.set_item("target", obs.target)?;
     Ok(d)
 }
@@ -131,6 +134,12 @@ fn side_by_side(obs: &Observation, width: usize, height: usize) -> Vec<u8> {
         }
     }
     out
+}
+
+fn copy_if_sized<T: Copy>(dst: &mut [T], src: &[T]) {
+    if dst.len() == src.len() {
+        dst.copy_from_slice(src);
+    }
 }
 
 /// One simulator: `docir.DocirEnv`'s engine.
@@ -258,54 +267,56 @@ impl VecSim {
             .wrapping_add(i as u64)
     }
 
-    /// The batch as numpy arrays with a leading env axis.
+    /// The batch as numpy arrays with a leading env axis: the views are gathered on the
+    /// pool with the GIL released, then moved into numpy without another copy.
     fn batch<'py>(&self, py: Python<'py>, slots: &[Slot]) -> PyResult<Bound<'py, PyDict>> {
         let n = slots.len();
         let d = PyDict::new(py);
         let cfg = self.envs[0].config();
-        let (w, h) = (cfg.width, cfg.height);
+        let (w, h, hw) = (cfg.width, cfg.height, cfg.width * cfg.height);
         if cfg.render {
-            for (name, pick) in [("base", 0usize), ("wrist", 1)] {
-                fn view(s: &Slot, pick: usize) -> &docir_sim::View {
-                    if pick == 0 {
-                        &s.obs.base
-                    } else {
-                        &s.obs.wrist
-                    }
-                }
-                let mut rgb = Vec::with_capacity(n * h * w * 3);
-                let mut seg = Vec::with_capacity(n * h * w);
-                for s in slots {
-                    let v = view(s, pick);
-                    rgb.extend_from_slice(&v.rgb);
-                    seg.extend_from_slice(&v.seg);
-                }
-                d.set_item(
-                    format!("{name}_rgb"),
-                    PyArray1::from_vec(py, rgb).reshape([n, h, w, 3])?,
-                )?;
-                d.set_item(
-                    format!("{name}_seg"),
-                    PyArray1::from_vec(py, seg).reshape([n, h, w])?,
-                )?;
-            }
+            let mut base_rgb = vec![0u8; n * hw * 3];
+            let mut base_seg = vec![0u16; n * hw];
+            let mut wrist_rgb = vec![0u8; n * hw * 3];
+            let mut wrist_seg = vec![0u16; n * hw];
+            let pool = &self.pool;
+            py.detach(|| {
+                pool.install(|| {
+                    slots
+                        .par_iter()
+                        .zip(base_rgb.par_chunks_mut(hw * 3))
+                        .zip(base_seg.par_chunks_mut(hw))
+                        .zip(wrist_rgb.par_chunks_mut(hw * 3))
+                        .zip(wrist_seg.par_chunks_mut(hw))
+                        .for_each(|((((s, br), bs), wr), ws)| {
+                            copy_if_sized(br, &s.obs.base.rgb);
+                            copy_if_sized(bs, &s.obs.base.seg);
+                            copy_if_sized(wr, &s.obs.wrist.rgb);
+                            copy_if_sized(ws, &s.obs.wrist.seg);
+                        })
+                })
+            });
+            let rgb = |v: Vec<u8>| PyArray1::from_vec(py, v).reshape([n, h, w, 3]);
+            let seg = |v: Vec<u16>| PyArray1::from_vec(py, v).reshape([n, h, w]);
+            d.set_item("base_rgb", rgb(base_rgb)?)?;
+            d.set_item("base_seg", seg(base_seg)?)?;
+            d.set_item("wrist_rgb", rgb(wrist_rgb)?)?;
+            d.set_item("wrist_seg", seg(wrist_seg)?)?;
         }
-        let mut proprio = vec![0f32; n * docir_sim::api::Proprio::DIM];
-        for (s, out) in slots
-            .iter()
-            .zip(proprio.chunks_mut(docir_sim::api::Proprio::DIM))
-        {
+        let pd = docir_sim::api::Proprio::DIM;
+        let mut proprio = vec![0f32; n * pd];
+        for (s, out) in slots.iter().zip(proprio.chunks_mut(pd)) {
             s.obs.proprio.write_to(out);
         }
-        d.set_item(
-            "proprio",
-            PyArray1::from_vec(py, proprio).reshape([n, docir_sim::api::Proprio::DIM])?,
-        )?;
+        d.set_item("proprio", PyArray1::from_vec(py, proprio).reshape([n, pd])?)?;
         let sd = cfg.state_dim();
-        let state: Vec<f32> = slots
-            .iter()
-            .flat_map(|s| s.obs.state.iter().copied())
-            .collect();
+        // A simulator always measures the state; zeros keep the batch rectangular otherwise.
+        let mut state = vec![0f32; n * sd];
+        for (s, out) in slots.iter().zip(state.chunks_mut(sd.max(1))) {
+            if let Some(v) = s.obs.state.as_deref() {
+                copy_if_sized(out, v);
+            }
+        }
         d.set_item("state", PyArray1::from_vec(py, state).reshape([n, sd])?)?;
         let target: Vec<i64> = slots.iter().map(|s| s.obs.target as i64).collect();
         d.set_item("target", PyArray1::from_vec(py, target))?;
@@ -343,11 +354,18 @@ impl VecSim {
             .map(|i| self.seed(i, self.episodes[i]))
             .collect();
         d.set_item("episode_seed", PyArray1::from_vec(py, seeds))?;
-        let interest = PyList::empty(py);
-        for s in slots {
-            interest.append(s.obs.interest.clone())?;
+        // Every env of a batch runs the same task, so the same number of objects of interest.
+        let k = slots.first().map_or(0, |s| s.obs.interest.len());
+        let mut interest = vec![-1i64; slots.len() * k];
+        for (s, row) in slots.iter().zip(interest.chunks_mut(k.max(1))) {
+            for (dst, &src) in row.iter_mut().zip(&s.obs.interest) {
+                *dst = src as i64;
+            }
         }
-        d.set_item("interest", interest)?;
+        d.set_item(
+            "interest",
+            PyArray1::from_vec(py, interest).reshape([slots.len(), k])?,
+        )?;
         let finals = PyList::empty(py);
         for (i, s) in slots.iter().enumerate() {
             if let Some(f) = &s.final_obs {

@@ -3,6 +3,9 @@
 //! then how the cost grows with the number of objects and with resolution.
 //!
 //! `cargo run --release -p docir-sim --example bench_sim -- --json`
+//!
+//! `--vec-only --envs 16 --threads 2` measures only the vector env, (3,2) at 64x64, as
+//! `python/bench/bench_env.py` does from Python in the same run.
 
 use std::time::Instant;
 
@@ -24,6 +27,15 @@ struct Args {
     /// Print the final JSON line.
     #[arg(long)]
     json: bool,
+    /// Only the vector env measurement.
+    #[arg(long)]
+    vec_only: bool,
+    /// Environments of the vector env.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Threads of the vector env.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
 }
 
 fn random_action(rng: &mut ChaCha8Rng) -> Action {
@@ -104,6 +116,22 @@ fn main() -> anyhow::Result<()> {
     };
     let n = args.steps;
     let r = args.reps;
+    if args.vec_only {
+        let rate = vector(&scene(3, 2, 64), args.envs, args.threads, n, r)?;
+        println!(
+            "VecEnv {} envs, {} threads, (3,2), 64x64: {rate:.0} steps/s",
+            args.envs, args.threads
+        );
+        if args.json {
+            let j = serde_json::json!({
+                "vec_steps_per_s_64": rate.round(),
+                "vec_envs": args.envs,
+                "vec_threads": args.threads,
+            });
+            println!("{j}");
+        }
+        return Ok(());
+    }
     let s64 = single(&scene(3, 2, 64), n, r)?;
     println!("1 env, 1 thread, (3,2), 64x64 base+wrist RGB+seg: {s64:.0} steps/s");
     let s128 = single(&scene(3, 2, 128), n / 3, r)?;
@@ -112,8 +140,11 @@ fn main() -> anyhow::Result<()> {
     state_only.render = false;
     let s_state = single(&state_only, n, r)?;
     println!("1 env, 1 thread, (3,2), state only: {s_state:.0} steps/s");
-    let v64 = vector(&scene(3, 2, 64), 16, 2, n, r)?;
-    println!("VecEnv 16 envs, 2 threads, 64x64: {v64:.0} steps/s");
+    let v64 = vector(&scene(3, 2, 64), args.envs, args.threads, n, r)?;
+    println!(
+        "VecEnv {} envs, {} threads, 64x64: {v64:.0} steps/s",
+        args.envs, args.threads
+    );
     let mut by_objects = serde_json::Map::new();
     for (c, p) in [(2, 1), (3, 2), (4, 3), (5, 4)] {
         let rate = single(&scene(c, p, 64), n / 2, r)?;
@@ -148,8 +179,8 @@ fn main() -> anyhow::Result<()> {
             "steps_per_s_128": s128.round(),
             "steps_per_s_state_only": s_state.round(),
             "vec_steps_per_s_64": v64.round(),
-            "vec_envs": 16,
-            "vec_threads": 2,
+            "vec_envs": args.envs,
+            "vec_threads": args.threads,
             "steps_per_s_64_by_objects": by_objects,
             "steps_per_s_by_resolution": by_res,
             "steps_per_s_128x72": rate_wide.round(),
