@@ -24,7 +24,8 @@ class DocirVectorEnv(gym.vector.VectorEnv):
     env ``i`` with ``seed + i``. ``autoreset_mode`` is ``NEXT_STEP`` (Gymnasium's default: the
     step after an episode ends resets that env, ignores its action and returns reward 0) or
     ``SAME_STEP`` (the ending step resets; the last observation is in
-    ``infos["final_obs"]``, masked by ``infos["_final_obs"]``).
+    ``infos["final_obs"]`` and its objects of interest in ``infos["final_info"]``, both
+    masked by ``infos["_final_obs"]``).
     """
 
     def __init__(self, num_envs=1, task=None, target=None, cubes=None, plates=None, width=None,
@@ -85,8 +86,10 @@ class DocirVectorEnv(gym.vector.VectorEnv):
             out[f"_{key}"] = every
         if finals:
             final_obs = np.full(self.num_envs, None, dtype=object)
+            final_info = np.full(self.num_envs, None, dtype=object)
             mask = np.zeros(self.num_envs, dtype=bool)
-            for i, o in finals:
-                final_obs[i], mask[i] = o, True
+            for i, o, interest in finals:
+                final_obs[i], final_info[i], mask[i] = o, {"interest": interest}, True
             out["final_obs"], out["_final_obs"] = final_obs, mask
+            out["final_info"], out["_final_info"] = final_info, mask
         return out

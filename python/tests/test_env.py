@@ -160,6 +160,7 @@ def test_same_step_autoreset_returns_the_final_observation():
         single.step(zero[i])
         last, *_ = single.step(zero[i])
         assert np.array_equal(infos["final_obs"][i]["base_rgb"], last["base_rgb"])
+        assert infos["final_info"][i]["interest"] == [last["target"]]
         first, _ = single.reset(seed=n + i)
         assert np.array_equal(obs["base_rgb"][i], first["base_rgb"])
 

@@ -369,7 +369,7 @@ impl VecSim {
         let finals = PyList::empty(py);
         for (i, s) in slots.iter().enumerate() {
             if let Some(f) = &s.final_obs {
-                finals.append((i, obs_dict(py, f)?))?;
+                finals.append((i, obs_dict(py, f)?, f.interest.clone()))?;
             }
         }
         d.set_item("final_obs", finals)?;
