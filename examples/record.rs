@@ -81,6 +81,9 @@ fn interrupted() -> bool {
 }
 
 fn main() -> Result<()> {
+    // The libraries log (the safety envelope's clamps among them); warnings go to stderr
+    // unless RUST_LOG says otherwise.
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     let args = Args::parse();
     // As in sim_to_real: with motion running the sweep stops at the next period and the
     // session ends properly; otherwise there is nothing to stop.

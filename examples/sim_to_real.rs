@@ -127,6 +127,9 @@ fn real_world(mut cfg: EnvConfig) -> EnvConfig {
 }
 
 fn main() -> Result<()> {
+    // The libraries log (the safety envelope's clamps among them); warnings go to stderr
+    // unless RUST_LOG says otherwise.
+    env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     // Large tensors are made afresh every step: keep them in the heap (see its docs).
     docir_policy::tune_allocator();
     let args = Args::parse();

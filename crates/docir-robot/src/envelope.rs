@@ -92,7 +92,8 @@ pub enum LimitStrategy {
     Error,
     /// Clamp silently (counted in [`EnvelopeStats::clamped`]).
     Clamp,
-    /// Clamp, count, and (with `std`) print one line to stderr per clamped command.
+    /// Clamp, count, and log a warning per clamped command (`log::warn!`; the binary's
+    /// logger decides where it goes).
     #[default]
     ClampWithWarn,
 }
@@ -454,9 +455,8 @@ impl SafetyEnvelope {
             Some(v) => {
                 self.stats.clamped += 1;
                 self.stats.last_violation = Some(v);
-                #[cfg(feature = "std")]
                 if self.cfg.strategy == LimitStrategy::ClampWithWarn {
-                    std::eprintln!("docir-robot safety envelope: clamped: {v}");
+                    log::warn!("safety envelope clamped a command: {v}");
                 }
             }
         }
