@@ -11,17 +11,37 @@
 //! (wall time; the CPU time of all threads per call beside it).
 //! `--reference` also times candle's own ops (the implementation before the fused CPU
 //! kernels) in the same process. Prints a table, and a JSON object as the last line.
+//!
+//! ```text
+//! RAYON_NUM_THREADS=1 cargo run --release -p docir-segment --example bench_vit -- --both-views [--steps 400] [--frame 64]
+//! ```
+//!
+//! `--both-views` instead times the segmenter part of a deploy-loop step: both views (base
+//! and wrist, `--frame`² RGB each, the simulator cameras' 64² by default) segmented to ids
+//! at the frame size, with ViT-S/14 + the decoder at 112² and, for comparison, the small
+//! deploy segmenter at 64² (random weights: latency does not depend on them). Two ways, as
+//! `LearnedMasks` does them: a segmenter per view on two threads side by side
+//! (`per_view_threads`, the deploy default; with `RAYON_NUM_THREADS=1` each view gets one
+//! candle thread), and one segmenter with both views in one batch (`batched`; its backbone
+//! and its logits alone beside it, to split the time). 5 warm-up steps, then `--steps` timed
+//! ones; p50 / p99 / max wall ms per step and the mean CPU ms of all threads per step (on a
+//! loaded machine wall time includes waiting for a core), and a JSON object as the last line.
 
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use docir_segment::{weights, Result, SegmentError, Vit, VitConfig};
+use docir_segment::{
+    weights, ClassKind, ClassList, Result, SegmentError, Segmenter, SegmenterConfig, Vit, VitConfig,
+};
 
 struct Args {
     secs: f64,
     reps: usize,
     sizes: Vec<usize>,
     reference: bool,
+    both_views: bool,
+    steps: usize,
+    frame: usize,
 }
 
 fn parse() -> Result<Args> {
@@ -30,6 +50,9 @@ fn parse() -> Result<Args> {
         reps: 3,
         sizes: vec![224, 112],
         reference: false,
+        both_views: false,
+        steps: 400,
+        frame: 64,
     };
     let mut it = std::env::args().skip(1);
     let bad = |m: String| SegmentError::InvalidConfig(m);
@@ -45,6 +68,9 @@ fn parse() -> Result<Args> {
                     .collect::<Result<_>>()?
             }
             "--reference" => a.reference = true,
+            "--both-views" => a.both_views = true,
+            "--steps" => a.steps = val()?.parse().map_err(|e| bad(format!("--steps: {e}")))?,
+            "--frame" => a.frame = val()?.parse().map_err(|e| bad(format!("--frame: {e}")))?,
             _ => return Err(bad(format!("unknown argument {k}"))),
         }
     }
@@ -100,8 +126,152 @@ fn time(vit: &Vit, x: &Tensor, secs: f64, reps: usize) -> Result<(f64, Option<f6
     Ok((median(runs), cpu))
 }
 
+/// The `q`-quantile (nearest rank) of `v`, sorted in place.
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n => v[((q * n as f64).ceil() as usize).clamp(1, n) - 1],
+    }
+}
+
+fn round2(v: f64) -> f64 {
+    (v * 100.0).round() / 100.0
+}
+
+/// Per-step wall ms of `steps` calls of `step` after 5 warm-up calls.
+fn step_times(steps: usize, step: &dyn Fn() -> Result<()>) -> Result<Vec<f64>> {
+    for _ in 0..5 {
+        step()?;
+    }
+    (0..steps.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            step()?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect()
+}
+
+fn both_views(a: &Args) -> Result<()> {
+    let dev = Device::Cpu;
+    // The committed deploy segmenters' 11 classes: the decoder's width depends on them.
+    let objects = [
+        "cube_red",
+        "cube_green",
+        "cube_blue",
+        "cube_yellow",
+        "cube_magenta",
+        "plate_white",
+        "plate_orange",
+        "plate_cyan",
+        "plate_purple",
+    ];
+    let classes = ClassList::new(
+        [
+            ("background", ClassKind::Background),
+            ("robot", ClassKind::Robot),
+        ]
+        .into_iter()
+        .chain(objects.map(|n| (n, ClassKind::Object)))
+        .map(|(n, k)| (n.to_string(), k, [0, 0, 0])),
+    )?;
+    let mut vits = SegmenterConfig::vit_small_14(classes.clone());
+    vits.input_width = 112;
+    vits.input_height = 112;
+    let small = SegmenterConfig::deploy_small(classes);
+    let f = a.frame;
+    let base_rgb: Vec<u8> = (0..f * f * 3).map(|i| (i * 31 % 251) as u8).collect();
+    let wrist_rgb: Vec<u8> = (0..f * f * 3).map(|i| (i * 17 % 241) as u8).collect();
+    let threads = candle_core::utils::get_num_threads();
+    let mut rows = Vec::new();
+    println!("| segmenter | input | views | p50 ms | p99 ms | max ms | CPU ms / step |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    for (name, cfg) in [("vits14", vits), ("small", small)] {
+        let base = Segmenter::random(cfg.clone(), 0, &dev)?;
+        let wrist = Segmenter::random(cfg.clone(), 1, &dev)?;
+        let per_view = || -> Result<()> {
+            let (b, w) = std::thread::scope(|s| {
+                let h = s.spawn(|| wrist.segment(&wrist_rgb, f, f));
+                (base.segment(&base_rgb, f, f), h.join())
+            });
+            let w = w.map_err(|_| SegmentError::InvalidConfig("wrist thread panicked".into()))?;
+            b?;
+            w?;
+            Ok(())
+        };
+        let batched = || -> Result<()> {
+            base.segment_batch(&[(&base_rgb, f, f), (&wrist_rgb, f, f)])?;
+            Ok(())
+        };
+        let x = Tensor::cat(
+            &[
+                &base.preprocess(&base_rgb, f, f)?,
+                &wrist.preprocess(&wrist_rgb, f, f)?,
+            ],
+            0,
+        )?;
+        // The parts of `batched`: the backbone alone, and backbone + decoder to logits.
+        let backbone = || -> Result<()> {
+            base.features(&x)?;
+            Ok(())
+        };
+        let logits = || -> Result<()> {
+            base.logits(&x)?;
+            Ok(())
+        };
+        let modes: [(&str, &dyn Fn() -> Result<()>); 4] = [
+            ("per_view_threads", &per_view),
+            ("batched", &batched),
+            ("batched_backbone_only", &backbone),
+            ("batched_logits_only", &logits),
+        ];
+        for (mode, step) in modes {
+            let c0 = cpu_secs();
+            let mut t = step_times(a.steps, step)?;
+            let cpu = match (c0, cpu_secs()) {
+                (Some(c0), Some(c1)) => Some((c1 - c0) * 1e3 / (a.steps.max(1) + 5) as f64),
+                _ => None,
+            };
+            let (p50, p99, max) = (
+                quantile(&mut t, 0.5),
+                quantile(&mut t, 0.99),
+                quantile(&mut t, 1.0),
+            );
+            let cpu_txt = cpu.map_or("-".into(), |c| format!("{c:.1}"));
+            println!(
+                "| {name} | {}x{} | {mode} | {p50:.1} | {p99:.1} | {max:.1} | {cpu_txt} |",
+                cfg.input_width, cfg.input_height
+            );
+            rows.push(serde_json::json!({
+                "segmenter": name,
+                "input": [cfg.input_width, cfg.input_height],
+                "mode": mode,
+                "p50_ms": round2(p50),
+                "p99_ms": round2(p99),
+                "max_ms": round2(max),
+                "cpu_ms_per_step": cpu.map(round2),
+            }));
+        }
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "bench": "both_views",
+            "frame": [f, f],
+            "threads": threads,
+            "steps": a.steps,
+            "results": rows,
+        })
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let a = parse()?;
+    if a.both_views {
+        return both_views(&a);
+    }
     let dev = Device::Cpu;
     let cfg = VitConfig::vit_small_14();
     let params = weights::init_params(&weights::backbone_specs(&cfg), 0, &dev)?;

@@ -1,4 +1,5 @@
-//! Fused CPU inference kernels for the ViT blocks (f32, no gradient).
+//! Fused CPU inference kernels for the ViT blocks and the decoder's convolutions (f32, no
+//! gradient).
 //!
 //! candle's ops make every step its own pass over memory with its own allocation: the bias
 //! add, layer scale and residual after each product, a contiguous copy for each of q, k and v
@@ -511,6 +512,104 @@ pub(crate) fn block_forward(
     linear(&mut proj, &h, p.fc2_w, None, hidden)?;
     residual_rows(&mut x1, &proj, p.fc2_b, p.ls2);
     Ok(x1)
+}
+
+// ---------------------------------------------------------------------------------------------
+// The decoder's 3×3 convolutions.
+
+/// A 3×3 "same" (zero-padded) convolution of pixel-major images `[b × h × w × Σc]`, given as
+/// parts concatenated along channels (`(data, c)`, each `[b × h × w × c]`), with a PyTorch
+/// weight `[out × Σc × 3 × 3]`, into `dst[b × h × w × out]`, ReLU applied when `relu`.
+///
+/// The parts are copied once into one zero-padded buffer; for an output pixel at padded
+/// offset `o` the three taps of kernel row `ky` are the `3·Σc` values from pixel
+/// `o + ky·(w + 2)` on, so each kernel row is one product over every padded position with
+/// `k = 3·Σc` (rows of `a` overlapping), three in all, instead of an im2col copy nine times
+/// the input's size. Outputs at the two padding columns and rows are computed and dropped
+/// (`(h+2)(w+2) / hw`, 4 % more at 112²).
+pub(crate) fn conv3x3(
+    dst: &mut [f32],
+    parts: &[(&[f32], usize)],
+    weight: &[f32],
+    bias: &[f32],
+    (b, h, w): (usize, usize, usize),
+    relu: bool,
+) -> candle_core::Result<()> {
+    let cin: usize = parts.iter().map(|p| p.1).sum();
+    let out = bias.len();
+    let pixels = b * h * w;
+    if parts.iter().any(|(d, c)| d.len() != pixels * c)
+        || weight.len() != out * cin * 9
+        || dst.len() != pixels * out
+    {
+        return Err(extent_error("convolution"));
+    }
+    if pixels == 0 || out == 0 || cin == 0 {
+        return Ok(());
+    }
+    let (ph, pw) = (h + 2, w + 2);
+    let m = b * ph * pw;
+    // The taps of the last padded position reach 2·pw + 2 pixels past it.
+    let mut padded = vec![0f32; (m + 2 * pw + 2) * cin];
+    let mut c0 = 0;
+    for &(data, c) in parts {
+        for (i, px) in data.chunks_exact(c).enumerate() {
+            let (bi, y, x) = (i / (h * w), i / w % h, i % w);
+            let q = ((bi * ph + y + 1) * pw + x + 1) * cin + c0;
+            padded[q..q + c].copy_from_slice(px);
+        }
+        c0 += c;
+    }
+    // [ky][kx][in][out], so the rows of kernel row ky are one contiguous (3·cin × out) block.
+    let mut wt = vec![0f32; 9 * cin * out];
+    for o in 0..out {
+        for ci in 0..cin {
+            for t in 0..9 {
+                wt[(t * cin + ci) * out + o] = weight[(o * cin + ci) * 9 + t];
+            }
+        }
+    }
+    let mut acc = vec![0f32; m * out];
+    fill_rows(&mut acc, bias);
+    for ky in 0..3 {
+        let a = padded
+            .get(ky * pw * cin..)
+            .ok_or_else(|| extent_error("convolution input"))?;
+        let wk = wt
+            .get(ky * 3 * cin * out..(ky + 1) * 3 * cin * out)
+            .ok_or_else(|| extent_error("convolution weight"))?;
+        matmul(
+            &mut acc,
+            out,
+            true,
+            Mat {
+                data: a,
+                rs: cin,
+                cs: 1,
+            },
+            Mat {
+                data: wk,
+                rs: out,
+                cs: 1,
+            },
+            (m, out, 3 * cin),
+            1.0,
+            parallelism(),
+        )?;
+    }
+    for (i, d) in dst.chunks_exact_mut(out).enumerate() {
+        let (bi, y, x) = (i / (h * w), i / w % h, i % w);
+        let q = ((bi * ph + y) * pw + x) * out;
+        let src = &acc[q..q + out];
+        if relu {
+            for (d, s) in d.iter_mut().zip(src) {
+                *d = s.max(0.0);
+            }
+        } else {
+            d.copy_from_slice(src);
+        }
+    }
+    Ok(())
 }
 
 // ---------------------------------------------------------------------------------------------

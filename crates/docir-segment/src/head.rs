@@ -2,10 +2,11 @@
 //! fused with two 3×3 convolutions over the full-resolution RGB. The RGB branch keeps small
 //! objects and boundaries that patch-sized logits alone would make blocky.
 
-use candle_core::{Device, Tensor};
+use candle_core::{CpuStorage, DType, Device, Storage, Tensor};
 
 use crate::config::SegmenterConfig;
 use crate::error::Result;
+use crate::fused;
 use crate::interp;
 use crate::vit::{take, Lin, TensorMap};
 
@@ -92,6 +93,8 @@ pub(crate) struct Decoder {
     fuse: Conv3,
     cls_w: Tensor,
     cls_b: Tensor,
+    /// Whether inference on the CPU runs the convolutions through [`fused::conv3x3`].
+    fused: bool,
 }
 
 impl Decoder {
@@ -112,7 +115,72 @@ impl Decoder {
             )?,
             cls_w: take(map, "decoder.classifier.weight", &[k, d.fuse_channels])?,
             cls_b: take(map, "decoder.classifier.bias", &[k])?,
+            fused: true,
         })
+    }
+
+    /// The same decoder on candle's ops only (`false`) or with the fused CPU convolutions
+    /// where they apply (`true`, the default); for comparisons.
+    #[cfg(test)]
+    pub(crate) fn with_fused_kernels(mut self, on: bool) -> Self {
+        self.fused = on;
+        self
+    }
+
+    /// The three convolutions (stem1, stem2, fuse over `[up_f, stem]`, each with its ReLU)
+    /// through [`fused::conv3x3`] when no gradient is needed and every tensor is contiguous
+    /// f32 on the CPU; `None` otherwise. `up_f` and `img` are pixel-major `(B, H, W, C)`.
+    fn fused_convs(&self, up_f: &Tensor, img: &Tensor) -> Result<Option<Tensor>> {
+        let tensors = [
+            up_f,
+            img,
+            &self.stem1.w,
+            &self.stem1.b,
+            &self.stem2.w,
+            &self.stem2.b,
+            &self.fuse.w,
+            &self.fuse.b,
+        ];
+        if !self.fused
+            || tensors
+                .iter()
+                .any(|t| t.track_op() || !t.device().is_cpu() || t.dtype() != DType::F32)
+        {
+            return Ok(None);
+        }
+        let (b, h, w, feat) = up_f.dims4()?;
+        let stem = self.stem1.b.dim(0)?;
+        let out = self.fuse.b.dim(0)?;
+        let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+        let mut s: Vec<&[f32]> = Vec::with_capacity(guards.len());
+        for (storage, layout) in &guards {
+            let (Storage::Cpu(CpuStorage::F32(v)), Some((from, to))) =
+                (&**storage, layout.contiguous_offsets())
+            else {
+                return Ok(None);
+            };
+            match v.get(from..to) {
+                Some(v) => s.push(v),
+                None => return Ok(None),
+            }
+        }
+        let px = b * h * w;
+        let mut s1 = vec![0f32; px * stem];
+        fused::conv3x3(&mut s1, &[(s[1], 3)], s[2], s[3], (b, h, w), true)?;
+        let mut s2 = vec![0f32; px * stem];
+        fused::conv3x3(&mut s2, &[(&s1, stem)], s[4], s[5], (b, h, w), true)?;
+        drop(s1);
+        let mut x = vec![0f32; px * out];
+        fused::conv3x3(
+            &mut x,
+            &[(s[0], feat), (&s2, stem)],
+            s[6],
+            s[7],
+            (b, h, w),
+            true,
+        )?;
+        drop(guards);
+        Ok(Some(Tensor::from_vec(x, (b, h, w, out), up_f.device())?))
     }
 
     /// Logits `(B, H, W, K)` from feature grids `(B, rows, cols, D)` (one per layer) and the
@@ -133,13 +201,17 @@ impl Decoder {
         let up_f = upsample_nhwc(&f, &rm, &cm)?;
         let up_pl = upsample_nhwc(&pl, &rm, &cm)?;
         let img = image.permute((0, 2, 3, 1))?.contiguous()?;
-        let idx = im2col_index(img.dim(0)?, h, w, dev)?;
-        let s = self.stem1.forward(&img, &idx)?.relu()?;
-        let s = self.stem2.forward(&s, &idx)?.relu()?;
-        let x = self
-            .fuse
-            .forward(&Tensor::cat(&[&up_f, &s], 3)?, &idx)?
-            .relu()?;
+        let x = match self.fused_convs(&up_f, &img)? {
+            Some(x) => x,
+            None => {
+                let idx = im2col_index(img.dim(0)?, h, w, dev)?;
+                let s = self.stem1.forward(&img, &idx)?.relu()?;
+                let s = self.stem2.forward(&s, &idx)?.relu()?;
+                self.fuse
+                    .forward(&Tensor::cat(&[&up_f, &s], 3)?, &idx)?
+                    .relu()?
+            }
+        };
         Ok((conv1x1(&x, &self.cls_w, &self.cls_b)? + up_pl)?)
     }
 }
@@ -182,6 +254,83 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (2, inp, h, w), &dev).unwrap();
         let diff = crate::tests::max_abs_diff(&conv3_nchw(&c, &x), &reference(&x, &wt, &b));
         assert!(diff < 1e-4, "{diff}");
+    }
+
+    #[test]
+    fn fused_conv_matches_a_direct_convolution() {
+        // Two parts concatenated along channels, batch 2, non-square, with ReLU.
+        let dev = Device::Cpu;
+        let (n, h, w, c1, c2, out) = (2, 5, 7, 3, 4, 6);
+        let a = Tensor::randn(0f32, 1.0, (n, c1, h, w), &dev).unwrap();
+        let bb = Tensor::randn(0f32, 1.0, (n, c2, h, w), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 1.0, (out, c1 + c2, 3, 3), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, out, &dev).unwrap();
+        let want = reference(&Tensor::cat(&[&a, &bb], 1).unwrap(), &wt, &bias)
+            .relu()
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap();
+        let nhwc = |t: &Tensor| {
+            t.permute((0, 2, 3, 1))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let (av, bv) = (nhwc(&a), nhwc(&bb));
+        let mut got = vec![0f32; n * h * w * out];
+        fused::conv3x3(
+            &mut got,
+            &[(&av, c1), (&bv, c2)],
+            &wt.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            &bias.to_vec1::<f32>().unwrap(),
+            (n, h, w),
+            true,
+        )
+        .unwrap();
+        let got = Tensor::from_vec(got, (n, h, w, out), &dev).unwrap();
+        let diff = crate::tests::max_abs_diff(&got, &want);
+        assert!(diff < 1e-4, "{diff}");
+        // Inconsistent extents are an error, not a panic.
+        assert!(fused::conv3x3(
+            &mut [0f32; 3],
+            &[(&av, c1)],
+            &[0.0; 9],
+            &[0.0],
+            (n, h, w),
+            false
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn fused_decoder_matches_candle_ops() {
+        let dev = Device::Cpu;
+        let cfg = crate::tests::tiny_config();
+        let mut params =
+            crate::weights::init_params(&crate::weights::decoder_specs(&cfg), 3, &dev).unwrap();
+        // Random biases too, so the padding and the ReLU are exercised.
+        for (name, t) in params.iter_mut() {
+            if name.ends_with(".bias") {
+                *t = Tensor::randn(0f32, 0.5, t.dims(), &dev).unwrap();
+            }
+        }
+        let fast = Decoder::new(&cfg, &params).unwrap();
+        let slow = Decoder::new(&cfg, &params)
+            .unwrap()
+            .with_fused_kernels(false);
+        let d = cfg.backbone.embed_dim;
+        let feats: Vec<Tensor> = (0..cfg.feature_layers.len())
+            .map(|_| Tensor::randn(0f32, 1.0, (2, 3, 5, d), &dev).unwrap())
+            .collect();
+        let img = Tensor::randn(0f32, 1.0, (2, 3, 12, 20), &dev).unwrap();
+        let a = fast.forward(&feats, &img).unwrap();
+        let b = slow.forward(&feats, &img).unwrap();
+        assert_eq!(a.dims(), &[2, 12, 20, cfg.num_classes()]);
+        let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        let diff = crate::tests::max_abs_diff(&a, &b) / scale.to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "relative difference {diff}");
     }
 
     #[test]
