@@ -2,8 +2,13 @@
 //!
 //! ```text
 //! cargo run --release --example evaluate -- --checkpoint checkpoints/docir-pick-varying-2c1p \
-//!     --episodes 100 [--ood unseen-colours|distractors] [--seed S] [--seeds test|selection]
+//!     --episodes 100 [--ood unseen-colours|distractors] [--seed S] [--seeds test|selection] \
+//!     [--gif DIR [--gif-episodes 3]]
 //! ```
+//!
+//! `--gif DIR` writes the first `--gif-episodes` episodes as animated GIFs
+//! (`DIR/episode-<index>.gif`: per camera RGB, segmentation by role, the three DOCIR groups;
+//! the action as bars), recorded while they are evaluated.
 //!
 //! `--checkpoint` is a checkpoint directory, or a run's `OUT/best` / `OUT/latest` (the
 //! pointer is followed). Episodes come from the *test* seeds by default, disjoint from the
@@ -16,6 +21,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Parser;
+use docir::video::Recorder;
 use docir_policy::checkpoint::{load_policy, resolve};
 use docir_policy::eval::{evaluate_episodes, SeedSet};
 use docir_policy::PolicyError;
@@ -51,6 +57,12 @@ struct Args {
     /// displaced, closest approach, failure) to this file, one JSON object per line.
     #[arg(long)]
     outcomes: Option<PathBuf>,
+    /// Write the first `--gif-episodes` episodes as animated GIFs into this folder.
+    #[arg(long)]
+    gif: Option<PathBuf>,
+    /// Episodes `--gif` records.
+    #[arg(long, default_value_t = 3)]
+    gif_episodes: usize,
 }
 
 fn main() -> Result<()> {
@@ -68,16 +80,44 @@ fn main() -> Result<()> {
         Some(o) => anyhow::bail!("unknown --ood {o:?} (unseen-colours | distractors)"),
     };
     env.validate()?;
-    let mut envs = (0..a.envs.clamp(1, a.episodes.max(1)))
-        .map(|_| SimEnv::new(env.clone()).map_err(PolicyError::Sim))
-        .collect::<Result<Vec<_>, _>>()?;
-    let t0 = std::time::Instant::now();
     let first = a
         .seed
         .checked_mul(1_000_000)
         .ok_or_else(|| anyhow::anyhow!("--seed {} is too large", a.seed))?;
+    // Recording wraps every env; only the episodes of the wanted seeds keep frames.
+    let gif_count = if a.gif.is_some() {
+        a.gif_episodes.min(a.episodes)
+    } else {
+        0
+    };
+    let wanted: Vec<u64> = (0..gif_count as u64)
+        .map(|k| a.seeds.seed(first + k))
+        .collect();
+    let mut envs = (0..a.envs.clamp(1, a.episodes.max(1)))
+        .map(|_| {
+            SimEnv::new(env.clone())
+                .map(|e| Recorder::new(e, wanted.iter().copied()))
+                .map_err(PolicyError::Sim)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let t0 = std::time::Instant::now();
     let (r, episodes) = evaluate_episodes(&agent, &mut envs, a.episodes, a.seeds, first)?;
     let secs = t0.elapsed().as_secs_f64();
+    if let Some(dir) = &a.gif {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
+        let mut recorded = std::collections::BTreeMap::new();
+        for e in &mut envs {
+            recorded.append(&mut e.take_episodes());
+        }
+        for (k, seed) in wanted.iter().enumerate() {
+            if let Some(frames) = recorded.get(seed) {
+                let path = dir.join(format!("episode-{}.gif", first + k as u64));
+                docir::video::save(&path, frames, 20.0)?;
+                println!("wrote {} ({} frames)", path.display(), frames.len());
+            }
+        }
+    }
     // FNV-1a over every episode's (success, length), in episode order: equal digests, equal
     // episodes (compare runs with different --envs).
     let digest = episodes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, e| {

@@ -12,6 +12,7 @@ pub use docir_sim as sim;
 pub mod deploy;
 pub mod grid;
 pub mod record;
+pub mod video;
 
 #[cfg(all(feature = "franka", feature = "robotiq"))]
 pub mod hardware;
