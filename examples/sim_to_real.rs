@@ -49,6 +49,10 @@ struct Args {
     /// Episodes to draw as strips.
     #[arg(long, default_value_t = 3)]
     strips: usize,
+    /// Also write the strips' episodes as animated GIFs (per camera RGB, the segmentation the
+    /// masks came from by role, the three DOCIR groups; the action as bars).
+    #[arg(long)]
+    gif: bool,
     /// `sim` (default) or `franka` (real hardware; build with `--features hardware`).
     #[arg(long, default_value = "sim")]
     robot: String,
@@ -278,6 +282,16 @@ fn run_episodes<A: Arm, C: Clock, G: Gripper, B: Camera, W: Camera>(
         if record {
             let path = args.out.join(format!("{name}-episode{e}.png"));
             write_strip(&path, &r.records)?;
+            if args.gif {
+                let frames = r
+                    .records
+                    .iter()
+                    .map(|rec| docir::video::compose(&rec.obs, None, Some(&rec.action)))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let gif = args.out.join(format!("{name}-episode{e}.gif"));
+                // The loop runs at 20 Hz: the GIF plays in real time.
+                docir::video::save(&gif, &frames, 20.0)?;
+            }
         }
         reports.push(r);
         if interrupted() {
