@@ -82,6 +82,7 @@ def test_a_batch_is_the_stack_of_its_rows():
     (dict(seg=np.zeros((4, 5), np.uint16)), "same leading shape"),
     (dict(seg=np.full((4, 4), 77, np.uint16)), "77"),
     (dict(interest=[[0], [1]]), "rows"),
+    (dict(rgb=np.zeros((0, 4, 3), np.uint8), seg=np.zeros((0, 4), np.uint16)), "empty"),
 ])
 def test_bad_mask_arguments_raise_value_error(args, message):
     call = dict(rgb=np.zeros((4, 4, 3), np.uint8), seg=np.zeros((4, 4), np.uint16),

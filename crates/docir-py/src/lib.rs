@@ -655,6 +655,9 @@ fn mask<'py>(
         )));
     }
     let (h, w) = (ss[ss.len() - 2], ss[ss.len() - 1]);
+    if h == 0 || w == 0 {
+        return Err(value_err(format!("images must not be empty, got {h}x{w}")));
+    }
     let lead = &ss[..ss.len() - 2];
     let batch: usize = lead.iter().product();
     let interests: Vec<Vec<usize>> = if let Ok(one) = interest.extract::<Vec<usize>>() {
