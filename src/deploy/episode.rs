@@ -67,22 +67,15 @@ where
         }
         base.seg = sb.seg;
         wrist.seg = sw.seg;
-        let obs = Observation {
-            base,
-            wrist,
-            proprio: Proprio {
-                q: arm.q,
-                qd: arm.qd,
-                ee_pos: arm.ee_pos,
-                ee_quat: arm.ee_quat,
-                prev_action: controller.prev_action(),
-                grasped: gripper.grasped,
-            },
-            target: target_index,
-            interest: vec![target_index],
-            id_map: sb.id_map,
-            state: Vec::new(),
+        let proprio = Proprio {
+            q: arm.q,
+            qd: arm.qd,
+            ee_pos: arm.ee_pos,
+            ee_quat: arm.ee_quat,
+            prev_action: controller.prev_action(),
+            grasped: gripper.grasped,
         };
+        let obs = Observation::measured(base, wrist, proprio, target_index, sb.id_map);
         let action = controller.act(&obs, &mut timing)?;
 
         let t = Instant::now();

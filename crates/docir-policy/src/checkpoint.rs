@@ -4,7 +4,8 @@
 //! * `config.json`: the [`PolicyConfig`] (network + observation spec) and the simulator's
 //!   `EnvConfig` it was trained on, enough to rebuild and evaluate it;
 //! * for training checkpoints, `optimizer.safetensors` (Adam moments) and `state.json`
-//!   ([`TrainState`]: counters, rng, PPO config), so a killed run resumes where it was.
+//!   ([`TrainState`]: counters, rng, PPO config and, where the environments keep snapshots,
+//!   their state and the rollout's), so a killed run resumes where it was, bit for bit.
 //!
 //! A checkpoint is untrusted input. Loading ([`load_policy`]) validates `config.json`'s
 //! sizes against [`crate::limits`] before anything is allocated, compares the weights file's
@@ -44,10 +45,11 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use docir_sim::config::EnvConfig;
+use docir_sim::vec_env::VecEnvSnapshot;
 use serde::{Deserialize, Serialize};
 
 use crate::actor_critic::{ActorCritic, PolicyConfig};
-use crate::ppo::{Ppo, PpoConfig, RngState};
+use crate::ppo::{Ppo, PpoConfig, RngState, RolloutState};
 use crate::{PolicyError, Result};
 
 /// Weights file name.
@@ -68,6 +70,39 @@ pub struct CheckpointConfig {
     pub env: EnvConfig,
 }
 
+/// What a run needs beyond the networks, optimiser, counters and rng to continue exactly
+/// where it stopped: its training environments and the rollout state between iterations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResumeState {
+    /// The training environments, between two steps.
+    pub envs: VecEnvSnapshot,
+    /// The rollout state ([`Ppo::rollout_state`]).
+    pub rollout: RolloutState,
+}
+
+/// `state.json`'s [`TrainState::resume`] written through `serde_json::Value`, whose numbers
+/// are `f64` (an `f32` widened exactly), so every float reads back bit for bit.
+mod exact {
+    use serde::de::{DeserializeOwned, Error as _};
+    use serde::ser::Error as _;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub(super) fn serialize<T: Serialize, S: Serializer>(
+        v: &Option<T>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        serde_json::to_value(v)
+            .map_err(S::Error::custom)?
+            .serialize(s)
+    }
+
+    pub(super) fn deserialize<'de, T: DeserializeOwned, D: Deserializer<'de>>(
+        d: D,
+    ) -> Result<Option<T>, D::Error> {
+        serde_json::from_value(serde_json::Value::deserialize(d)?).map_err(D::Error::custom)
+    }
+}
+
 /// Counters and rng of a run, beside its optimiser state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainState {
@@ -85,6 +120,11 @@ pub struct TrainState {
     pub best_eval: Option<(f64, u64)>,
     /// Wall-clock seconds trained before this checkpoint (summed over resumes).
     pub elapsed_s: f64,
+    /// The environments and rollout state, where the run's environments keep snapshots;
+    /// absent in checkpoints written before they were kept (a run resumed from one restarts
+    /// its environments with new seeds).
+    #[serde(default, skip_serializing_if = "Option::is_none", with = "exact")]
+    pub resume: Option<ResumeState>,
 }
 
 /// Writes `bytes` to `path` (created or truncated) and fsyncs it.
@@ -222,6 +262,7 @@ struct TrainingSnapshot<'a> {
     env: &'a EnvConfig,
     best_eval: Option<(f64, u64)>,
     elapsed_s: f64,
+    resume: Option<&'a ResumeState>,
 }
 
 impl TrainingSnapshot<'_> {
@@ -263,6 +304,7 @@ impl TrainingSnapshot<'_> {
                     rng: ppo.rng_state(),
                     best_eval: self.best_eval,
                     elapsed_s: self.elapsed_s,
+                    resume: self.resume.cloned(),
                 },
             ),
         }
@@ -281,12 +323,14 @@ pub fn save_training(
     env: &EnvConfig,
     best_eval: Option<(f64, u64)>,
     elapsed_s: f64,
+    resume: Option<&ResumeState>,
 ) -> Result<()> {
     let snap = TrainingSnapshot {
         ppo,
         env,
         best_eval,
         elapsed_s,
+        resume,
     };
     replace_dir(dir, |d| {
         TrainingSnapshot::FILES
@@ -470,12 +514,14 @@ pub fn save_slot(
     env: &EnvConfig,
     best_eval: Option<(f64, u64)>,
     elapsed_s: f64,
+    resume: Option<&ResumeState>,
 ) -> Result<PathBuf> {
     let snap = TrainingSnapshot {
         ppo,
         env,
         best_eval,
         elapsed_s,
+        resume,
     };
     save_slot_until(run, slot, &snap, SAVE_STEPS.len())
 }
@@ -1153,6 +1199,7 @@ mod tests {
                             &env,
                             None,
                             0.0,
+                            None,
                         )
                         .unwrap();
                         true
@@ -1160,7 +1207,7 @@ mod tests {
                     Start::Legacy => {
                         // The old layout: a run's `latest/` directory.
                         let ppo = small_ppo(old.0, old.1);
-                        save_training(&run.join("latest"), &ppo, &env, None, 0.0).unwrap();
+                        save_training(&run.join("latest"), &ppo, &env, None, 0.0, None).unwrap();
                         true
                     }
                 };
@@ -1170,6 +1217,7 @@ mod tests {
                     env: &env,
                     best_eval: None,
                     elapsed_s: 0.0,
+                    resume: None,
                 };
                 let dir = save_slot_until(&run, Slot::Latest, &snap, k).unwrap();
                 if k < SAVE_COMMIT_STEP {
@@ -1199,6 +1247,7 @@ mod tests {
                     &env,
                     None,
                     0.0,
+                    None,
                 )
                 .unwrap();
                 assert_eq!(loaded(&run, Slot::Latest, &seeds), Some(next.1));
@@ -1233,16 +1282,35 @@ mod tests {
             &env,
             Some((0.5, 100)),
             0.0,
+            None,
         )
         .unwrap();
-        save_slot(&run, Slot::Latest, &small_ppo(2, 100), &env, None, 0.0).unwrap();
-        save_slot(&run, Slot::Latest, &small_ppo(3, 200), &env, None, 0.0).unwrap();
+        save_slot(
+            &run,
+            Slot::Latest,
+            &small_ppo(2, 100),
+            &env,
+            None,
+            0.0,
+            None,
+        )
+        .unwrap();
+        save_slot(
+            &run,
+            Slot::Latest,
+            &small_ppo(3, 200),
+            &env,
+            None,
+            0.0,
+            None,
+        )
+        .unwrap();
         let seeds = [(1, 100), (3, 200)];
         let best = slot_dir(&run, Slot::Best).unwrap().unwrap();
         assert_eq!(read_train_state(&best).unwrap().best_eval, Some((0.5, 100)));
         assert_eq!(loaded(&run, Slot::Latest, &seeds), Some(200));
         // The same step saved twice (a redone iteration) gets a fresh directory.
-        let d1 = save_slot(&run, Slot::Best, &small_ppo(1, 100), &env, None, 0.0).unwrap();
+        let d1 = save_slot(&run, Slot::Best, &small_ppo(1, 100), &env, None, 0.0, None).unwrap();
         assert_ne!(d1, best);
         assert!(!best.exists(), "the older copy is removed");
         assert_eq!(loaded(&run, Slot::Best, &seeds), Some(100));
@@ -1253,7 +1321,16 @@ mod tests {
     fn pointers_are_untrusted_and_a_run_is_not_a_checkpoint() {
         let run = tmp("pointer");
         let env = EnvConfig::default();
-        save_slot(&run, Slot::Latest, &small_ppo(1, 100), &env, None, 0.0).unwrap();
+        save_slot(
+            &run,
+            Slot::Latest,
+            &small_ppo(1, 100),
+            &env,
+            None,
+            0.0,
+            None,
+        )
+        .unwrap();
         // A run directory itself is not a checkpoint: the error says what to name.
         let err = load_policy(&run, &Device::Cpu).unwrap_err();
         assert!(matches!(err, PolicyError::Config(_)), "{err:?}");

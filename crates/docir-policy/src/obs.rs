@@ -554,13 +554,16 @@ impl ObsEncoder {
         // Privileged state.
         if spec.method == Method::State {
             let s = spec.state_dim;
-            if obs.state.len() != s {
+            let state = obs.state.as_deref().ok_or_else(|| {
+                mismatch("no privileged state (nothing measured it): a state policy cannot read this observation".into())
+            })?;
+            if state.len() != s {
                 return Err(mismatch(alloc::format!(
                     "state has {} values, expected {s}",
-                    obs.state.len()
+                    state.len()
                 )));
             }
-            batch.state[row * s..(row + 1) * s].copy_from_slice(&obs.state);
+            batch.state[row * s..(row + 1) * s].copy_from_slice(state);
         }
         // Images.
         let Some(grouping) = spec.grouping() else {

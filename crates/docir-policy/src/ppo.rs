@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use candle_core::Tensor;
+use docir_sim::vec_env::VecEnvSnapshot;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -238,7 +239,7 @@ struct Storage {
 }
 
 /// Completed-episode statistics over a rolling window.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 struct EpisodeStats {
     window: usize,
     returns: VecDeque<f32>,
@@ -304,6 +305,15 @@ pub struct RngState {
     pub stream: u64,
     /// Position in the stream (words).
     pub word_pos: u128,
+}
+
+/// What a run carries from one iteration into the next besides the networks, the optimiser,
+/// the rng and the environments: which envs' episodes just ended and the episode statistics
+/// (running and windowed). Saved with checkpoints, so a resumed run continues exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutState {
+    next_done: Vec<f32>,
+    stats: EpisodeStats,
 }
 
 // ---------------------------------------------------------------------------------------
@@ -436,6 +446,47 @@ impl Ppo {
         self.encoder.write_all(&obs, &mut self.next_obs)?;
         self.next_done.fill(0.0);
         self.stats = EpisodeStats::new(self.cfg.stats_window, self.cfg.num_envs);
+        Ok(())
+    }
+
+    /// The rollout state to save beside `envs`' snapshot ([`Ppo::resume`]).
+    pub fn rollout_state(&self) -> RolloutState {
+        RolloutState {
+            next_done: self.next_done.clone(),
+            stats: self.stats.clone(),
+        }
+    }
+
+    /// Continues a checkpointed run where it stopped, instead of [`Ppo::start`]: restores
+    /// `envs` from `snapshot`, encodes the observations they gave last and takes back the
+    /// rollout state saved with them. Together with [`Ppo::restore`] and the optimiser's
+    /// state, the next iteration is the one the run would have done.
+    ///
+    /// # Errors
+    /// [`PolicyError::Config`] if `envs` or `rollout` have the wrong size; as
+    /// [`VectorEnv::restore`]; mask errors.
+    pub fn resume(
+        &mut self,
+        envs: &mut dyn VectorEnv,
+        snapshot: &VecEnvSnapshot,
+        rollout: RolloutState,
+    ) -> Result<()> {
+        let n = self.cfg.num_envs;
+        let s = &rollout.stats;
+        if envs.num_envs() != n
+            || rollout.next_done.len() != n
+            || [s.run_return.len(), s.run_length.len(), s.run_success.len()] != [n; 3]
+        {
+            return Err(PolicyError::Config(alloc::format!(
+                "resuming {} envs with the rollout state of {}, the config has {n}",
+                envs.num_envs(),
+                rollout.next_done.len()
+            )));
+        }
+        let obs = envs.restore(snapshot)?;
+        self.encoder.write_all(&obs, &mut self.next_obs)?;
+        self.next_done = rollout.next_done;
+        self.stats = rollout.stats;
         Ok(())
     }
 

@@ -8,10 +8,11 @@
 use alloc::vec::Vec;
 
 use docir_mask::IdMap;
-use docir_sim::env::{Action, Env, Observation, Proprio, Step, StepInfo, View};
+use docir_sim::env::{Action, Env, EnvSnapshot, Observation, Proprio, Step, StepInfo, View};
 use docir_sim::error::SimError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 /// Segmentation id of the TCP square.
 const ROBOT_ID: u16 = 2;
@@ -128,19 +129,30 @@ impl ReachEnv {
             target: self.target,
             interest: alloc::vec![self.target],
             id_map: map,
-            state: alloc::vec![
+            state: Some(alloc::vec![
                 self.tcp[0],
                 self.tcp[1],
                 t[0],
                 t[1],
                 t[0] - self.tcp[0],
                 t[1] - self.tcp[1]
-            ],
+            ]),
         }
     }
 
     /// Length of the privileged state.
     pub const STATE_DIM: usize = 6;
+}
+
+/// What [`ReachEnv`]'s [`Env::snapshot`] keeps: everything but the config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct ReachSnapshot {
+    tcp: [f32; 2],
+    objects: Vec<[f32; 2]>,
+    target: usize,
+    steps: u32,
+    prev: [f32; 4],
+    live: bool,
 }
 
 impl Env for ReachEnv {
@@ -193,5 +205,38 @@ impl Env for ReachEnv {
             },
             final_obs: None,
         })
+    }
+
+    fn snapshot(&self) -> Option<EnvSnapshot> {
+        EnvSnapshot::of(&ReachSnapshot {
+            tcp: self.tcp,
+            objects: self.objects.clone(),
+            target: self.target,
+            steps: self.steps,
+            prev: self.prev,
+            live: self.live,
+        })
+        .ok()
+    }
+
+    fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<Observation, SimError> {
+        let s: ReachSnapshot = snapshot.read()?;
+        if s.objects.len() != self.cfg.objects.clamp(1, PALETTE.len())
+            || s.target >= s.objects.len()
+        {
+            return Err(SimError::Snapshot(alloc::format!(
+                "{} objects (target {}), but the config has {}",
+                s.objects.len(),
+                s.target,
+                self.cfg.objects
+            )));
+        }
+        self.tcp = s.tcp;
+        self.objects = s.objects;
+        self.target = s.target;
+        self.steps = s.steps;
+        self.prev = s.prev;
+        self.live = s.live;
+        Ok(self.observe())
     }
 }

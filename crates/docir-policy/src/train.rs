@@ -8,7 +8,7 @@
 //!   metrics.csv           one row per iteration (one series: see resume below)
 //!   learning_curve.png    rewritten as training goes
 //!   latest.json           -> ckpt-latest-<step>/: training checkpoint (weights, config,
-//!                            optimizer, counters)
+//!                            optimizer, counters, rng, training environments)
 //!   best.json             -> ckpt-best-<step>/: the checkpoint with the best evaluation
 //!                            success on the selection seeds so far
 //!   summary.json          how the run ended
@@ -28,6 +28,12 @@
 //! checkpoint directory) but no readable `latest` is refused
 //! ([`PolicyError::NoCheckpointToResume`]) rather than restarted from step 0. A fresh run
 //! saves a step-0 `latest` before its first row, so only damage leads there.
+//!
+//! A resumed run is the run never stopped, bit for bit: `latest` holds, beside the weights,
+//! optimiser, counters and rng, a snapshot of the training environments and the rollout
+//! state between iterations ([`checkpoint::ResumeState`]). A checkpoint without them
+//! (written before they were kept, or by environments that keep no snapshot) still resumes,
+//! with its environments restarted on new seeds, and says so in the run's notes.
 
 use alloc::string::ToString;
 use alloc::vec::Vec;
@@ -40,12 +46,12 @@ use docir_sim::env::Env;
 use serde::{Deserialize, Serialize};
 
 use crate::actor_critic::{ActorCritic, PolicyConfig};
-use crate::checkpoint::{self, Slot};
+use crate::checkpoint::{self, ResumeState, Slot};
 use crate::eval::{evaluate_set, train_seed_base, EvalResult, SeedSet};
 use crate::metrics::{self, dedup_resumed, read_metrics, MetricsLog};
 use crate::plot::plot_learning_curve;
 use crate::ppo::{Metrics, Ppo, PpoConfig};
-use crate::venv::EnvPool;
+use crate::venv::{EnvPool, VectorEnv};
 use crate::{PolicyError, Result};
 
 /// Options of a run (saved as `run.json`).
@@ -121,6 +127,15 @@ pub struct RunSummary {
     pub notes: Vec<String>,
 }
 
+/// What a checkpoint needs to continue `pool` and the rollout exactly, where the pool's
+/// environments keep snapshots.
+fn resume_state(pool: &dyn VectorEnv, ppo: &Ppo) -> Option<ResumeState> {
+    Some(ResumeState {
+        envs: pool.snapshot()?,
+        rollout: ppo.rollout_state(),
+    })
+}
+
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
     let text = serde_json::to_string_pretty(v).map_err(|e| PolicyError::format(path, e))?;
     std::fs::write(path, text).map_err(|e| PolicyError::io(path, e))
@@ -132,9 +147,10 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<()> {
 /// A fresh run refuses a directory that already holds one (pass `resume`). With `resume`:
 /// a directory without progress starts afresh; one whose `latest` checkpoint loads
 /// continues it, taking the network, env and PPO config from `out/run.json` (only
-/// `ppo.total_timesteps` may grow, from `opts`), restarting the env episodes with new
-/// seeds, and repairing and cutting `metrics.csv` back to the checkpoint's step
-/// ([`metrics::repair`]); anything else is refused.
+/// `ppo.total_timesteps` may grow, from `opts`), the training environments continuing from
+/// the checkpoint's snapshot (restarted with new seeds where it has none), and repairing and
+/// cutting `metrics.csv` back to the checkpoint's step ([`metrics::repair`]); anything else
+/// is refused.
 ///
 /// # Errors
 /// [`PolicyError::NoCheckpointToResume`] for a run with progress but no readable `latest`;
@@ -213,9 +229,11 @@ where
     let mut elapsed_before = 0.0;
     let mut restarts = 0;
     let mut notes = Vec::new();
+    let mut saved_envs = None;
     if let Some(dir) = &latest {
-        let state = checkpoint::load_training(dir, &mut ppo)
+        let mut state = checkpoint::load_training(dir, &mut ppo)
             .map_err(|e| refuse(alloc::format!("{}: {e}", dir.display())))?;
+        saved_envs = state.resume.take();
         best_eval = state.best_eval;
         elapsed_before = state.elapsed_s;
         restarts = state.iteration.max(1);
@@ -240,11 +258,9 @@ where
             }
         }
         notes.extend(metrics::repair(&metrics_csv, Some(state.global_step))?);
-    } else {
-        // A fresh run commits its step-0 state before it logs anything: from its first
-        // row on, the directory always holds a checkpoint to resume from.
-        checkpoint::save_slot(out, Slot::Latest, &ppo, &opts.env, None, 0.0)?;
     }
+    // Without a snapshot of the envs, a resumed run's episodes take seeds no earlier segment
+    // used (`restarts`); with one, the seed scheme continues from it.
     let mut pool = EnvPool::from_envs(
         (0..opts.ppo.num_envs)
             .map(|_| make_env(&opts.env))
@@ -254,7 +270,44 @@ where
     let mut eval_envs = (0..opts.eval_envs.clamp(1, opts.eval_episodes.max(1)))
         .map(|_| make_env(&opts.env))
         .collect::<Result<Vec<_>>>()?;
-    ppo.start(&mut pool)?;
+    const RESTART: &str = "the environments restart with new seeds, so this run will not be \
+                           bit-identical to one never stopped";
+    match saved_envs {
+        Some(saved) => match ppo.resume(&mut pool, &saved.envs, saved.rollout) {
+            Ok(()) => notes.push(
+                "the training environments continue from the checkpoint's snapshot".to_string(),
+            ),
+            Err(e) => {
+                notes.push(alloc::format!(
+                    "the checkpoint's environments do not restore ({e}): {RESTART}"
+                ));
+                ppo.start(&mut pool)?;
+            }
+        },
+        None => {
+            if latest.is_some() {
+                notes.push(alloc::format!(
+                    "the checkpoint holds no environment state (saved before checkpoints kept \
+                     it, or by environments that keep none): {RESTART}"
+                ));
+            }
+            ppo.start(&mut pool)?;
+        }
+    }
+    if latest.is_none() {
+        // A fresh run commits its step-0 state before it logs anything: from its first
+        // row on, the directory always holds a checkpoint to resume from.
+        let resume = resume_state(&pool, &ppo);
+        checkpoint::save_slot(
+            out,
+            Slot::Latest,
+            &ppo,
+            &opts.env,
+            None,
+            0.0,
+            resume.as_ref(),
+        )?;
+    }
     let mut log = MetricsLog::open(&metrics_csv)?;
     let curve = out.join("learning_curve.png");
     let title = alloc::format!(
@@ -298,7 +351,16 @@ where
             if best_eval.is_none_or(|(b, _)| r.success_rate > b) {
                 best_eval = Some((r.success_rate, ppo.global_step));
                 log.sync()?;
-                checkpoint::save_slot(out, Slot::Best, &ppo, &opts.env, best_eval, elapsed(&t0))?;
+                // Only `latest` is resumed from: `best` keeps no environments.
+                checkpoint::save_slot(
+                    out,
+                    Slot::Best,
+                    &ppo,
+                    &opts.env,
+                    best_eval,
+                    elapsed(&t0),
+                    None,
+                )?;
             }
             last_eval = Some(r);
         }
@@ -308,7 +370,16 @@ where
             // The rows up to this step are durable before the checkpoint that resumes
             // after them (resume cuts back rows past the checkpoint, never misses one).
             log.sync()?;
-            checkpoint::save_slot(out, Slot::Latest, &ppo, &opts.env, best_eval, elapsed(&t0))?;
+            let resume = resume_state(&pool, &ppo);
+            checkpoint::save_slot(
+                out,
+                Slot::Latest,
+                &ppo,
+                &opts.env,
+                best_eval,
+                elapsed(&t0),
+                resume.as_ref(),
+            )?;
         }
         if last || it % opts.plot_every.max(1) == 0 {
             redraw(&log)?;

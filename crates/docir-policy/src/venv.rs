@@ -6,6 +6,7 @@
 use alloc::vec::Vec;
 
 use docir_sim::env::{Action, Env, Observation, Step};
+use docir_sim::vec_env::VecEnvSnapshot;
 
 use crate::{PolicyError, Result};
 
@@ -26,6 +27,23 @@ pub trait VectorEnv {
     /// # Errors
     /// Simulator errors; [`PolicyError::Config`] for a wrong number of actions.
     fn step(&mut self, actions: &[Action]) -> Result<Vec<Step>>;
+
+    /// The batch's state between two steps, for [`VectorEnv::restore`]; `None` where it
+    /// keeps none (the default).
+    fn snapshot(&self) -> Option<VecEnvSnapshot> {
+        None
+    }
+
+    /// Puts the batch into `snapshot`'s state and returns the observations it gave last.
+    ///
+    /// # Errors
+    /// A snapshot of another batch; a batch that cannot restore (the default).
+    fn restore(&mut self, snapshot: &VecEnvSnapshot) -> Result<Vec<Observation>> {
+        let _ = snapshot;
+        Err(PolicyError::Sim(docir_sim::SimError::Snapshot(
+            "this vector env cannot restore snapshots".into(),
+        )))
+    }
 }
 
 /// The vectorised environment training uses: [`docir_sim::VecEnv`] over any
@@ -52,5 +70,13 @@ impl<E: Env + Send> VectorEnv for docir_sim::VecEnv<E> {
             )),
             r => r.map_err(sim),
         }
+    }
+
+    fn snapshot(&self) -> Option<VecEnvSnapshot> {
+        docir_sim::VecEnv::snapshot(self)
+    }
+
+    fn restore(&mut self, snapshot: &VecEnvSnapshot) -> Result<Vec<Observation>> {
+        docir_sim::VecEnv::restore(self, snapshot).map_err(sim)
     }
 }

@@ -50,7 +50,16 @@ fn save_loop_child() {
     loop {
         step += 1;
         let ppo = small_ppo(step);
-        checkpoint::save_slot(run, Slot::Latest, &ppo, &EnvConfig::default(), None, 0.0).unwrap();
+        checkpoint::save_slot(
+            run,
+            Slot::Latest,
+            &ppo,
+            &EnvConfig::default(),
+            None,
+            0.0,
+            None,
+        )
+        .unwrap();
         println!("saved {step}");
     }
 }

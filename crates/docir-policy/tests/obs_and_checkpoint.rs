@@ -103,6 +103,44 @@ fn docir_interest_group_holds_only_the_target() {
 }
 
 #[test]
+fn a_measured_observation_encodes_as_the_simulated_one_without_privileged_state() {
+    // What a robot measures (frames, ids, proprioception, the named target) is all an image
+    // policy reads; a state policy needs what nothing measured and says so.
+    let sim = observations(2);
+    let measured: Vec<_> = sim
+        .iter()
+        .map(|o| {
+            docir_sim::env::Observation::measured(
+                o.base.clone(),
+                o.wrist.clone(),
+                o.proprio,
+                o.target,
+                o.id_map.clone(),
+            )
+        })
+        .collect();
+    assert!(measured.iter().all(|o| o.state.is_none()));
+    for method in [Method::Docir, Method::Flat, Method::AblationA] {
+        let from_sim = ObsEncoder::new(spec(method)).unwrap().encode(&sim).unwrap();
+        let from_robot = ObsEncoder::new(spec(method))
+            .unwrap()
+            .encode(&measured)
+            .unwrap();
+        assert_eq!(from_sim.images, from_robot.images, "{method:?}");
+        assert_eq!(from_sim.proprio, from_robot.proprio, "{method:?}");
+        assert_eq!(from_sim.target, from_robot.target, "{method:?}");
+    }
+    let err = ObsEncoder::new(spec(Method::State))
+        .unwrap()
+        .encode(&measured)
+        .unwrap_err();
+    assert!(
+        matches!(&err, PolicyError::ObsMismatch { what, .. } if what.contains("privileged")),
+        "{err}"
+    );
+}
+
+#[test]
 fn wrong_image_size_is_reported() {
     let obs = observations(1);
     let mut spec = spec(Method::Docir);

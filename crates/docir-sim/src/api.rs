@@ -3,6 +3,8 @@
 //! the robot path, none of which needs a simulator instance to use these types.
 
 use docir_mask::IdMap;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
 use crate::error::SimError;
 
@@ -91,8 +93,32 @@ pub struct Observation {
     pub interest: Vec<usize>,
     /// Segmentation ids of both views.
     pub id_map: IdMap,
-    /// Privileged state, fixed length [`EnvConfig::state_dim`]: see [`crate::task::write_state`].
-    pub state: Vec<f32>,
+    /// Privileged state, fixed length [`crate::config::EnvConfig::state_dim`] (see
+    /// [`crate::task::write_state`]); `None` where nothing measures it, as on a robot.
+    pub state: Option<Vec<f32>>,
+}
+
+impl Observation {
+    /// What a robot measures: both frames with their segmentation and its id map,
+    /// proprioception and the object the operator names as the target, the only object of
+    /// interest. It has no privileged state.
+    pub fn measured(
+        base: View,
+        wrist: View,
+        proprio: Proprio,
+        target: usize,
+        id_map: IdMap,
+    ) -> Self {
+        Self {
+            base,
+            wrist,
+            proprio,
+            target,
+            interest: vec![target],
+            id_map,
+            state: None,
+        }
+    }
 }
 
 /// One control command.
@@ -175,6 +201,38 @@ pub struct Step {
     pub final_obs: Option<Box<Observation>>,
 }
 
+/// An environment's state between two steps, enough for [`Env::restore`] to continue its
+/// episode bit for bit (a resumed training run). Opaque JSON whose numbers are all `f64`
+/// (an `f32` widened exactly), so it survives a JSON file unchanged.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct EnvSnapshot(serde_json::Value);
+
+impl EnvSnapshot {
+    /// The snapshot of `state`, checked to read back as `state`.
+    ///
+    /// # Errors
+    /// [`SimError::Snapshot`] if it does not (JSON writes a non-finite float as `null`).
+    pub fn of<T: Serialize + DeserializeOwned + PartialEq>(state: &T) -> Result<Self, SimError> {
+        let v = serde_json::to_value(state).map_err(|e| SimError::Snapshot(e.to_string()))?;
+        let snapshot = Self(v);
+        if snapshot.read::<T>()? != *state {
+            return Err(SimError::Snapshot(
+                "the state does not read back as itself (a non-finite value?)".into(),
+            ));
+        }
+        Ok(snapshot)
+    }
+
+    /// The state this snapshot holds.
+    ///
+    /// # Errors
+    /// [`SimError::Snapshot`] if it holds another type's state.
+    pub fn read<T: DeserializeOwned>(&self) -> Result<T, SimError> {
+        T::deserialize(&self.0).map_err(|e| SimError::Snapshot(e.to_string()))
+    }
+}
+
 /// A Gymnasium-style environment.
 pub trait Env {
     /// Starts a new episode from `seed` (same seed → same episode).
@@ -188,4 +246,24 @@ pub trait Env {
     /// # Errors
     /// [`SimError::NonFiniteAction`], [`SimError::NeedsReset`].
     fn step(&mut self, action: &Action) -> Result<Step, SimError>;
+
+    /// The state [`Env::restore`] continues from bit for bit, or `None` for an environment
+    /// that keeps none (the default).
+    fn snapshot(&self) -> Option<EnvSnapshot> {
+        None
+    }
+
+    /// Puts the environment into a [`Env::snapshot`]'s state and returns the observation it
+    /// gave last before the snapshot was taken, so that the next step is the one it would
+    /// have taken.
+    ///
+    /// # Errors
+    /// [`SimError::Snapshot`] for another environment's or config's snapshot, or an
+    /// environment that keeps none (the default).
+    fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<Observation, SimError> {
+        let _ = snapshot;
+        Err(SimError::Snapshot(
+            "this environment cannot restore snapshots".into(),
+        ))
+    }
 }

@@ -5,6 +5,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use parry3d::shape::SharedShape;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::config::{EnvConfig, TargetMode, TaskKind};
 use crate::contact::{self, Grasp, ObjectShape, Pusher};
@@ -21,11 +22,11 @@ use crate::task::{self, TaskTargets};
 
 mod views;
 
-pub use crate::api::{Action, Env, Observation, Proprio, Step, StepInfo, View};
+pub use crate::api::{Action, Env, EnvSnapshot, Observation, Proprio, Step, StepInfo, View};
 pub use crate::state::{GroundTruth, SimState};
 
 /// Per-episode rendering parameters (domain randomisation lives here).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub(crate) struct EpisodeLook {
     pub light_dir: [f64; 3],
     pub light_intensity: f64,
@@ -72,6 +73,8 @@ pub struct SimEnv {
     render: bool,
     look: EpisodeLook,
     noise_rng: ChaCha8Rng,
+    /// `noise_rng` before the last observation: a restored snapshot renders that again.
+    obs_rng: ChaCha8Rng,
     views: views::Views,
     state_buf: Vec<f32>,
 }
@@ -171,6 +174,7 @@ impl SimEnv {
             render,
             look,
             noise_rng: ChaCha8Rng::seed_from_u64(0),
+            obs_rng: ChaCha8Rng::seed_from_u64(0),
             views,
             state_buf: Vec::new(),
             cfg,
@@ -597,6 +601,7 @@ impl SimEnv {
     /// # Errors
     /// [`SimError::Config`] if a (jittered) camera pose is degenerate.
     pub fn observe(&mut self) -> Result<Observation, SimError> {
+        self.obs_rng = self.noise_rng.clone();
         let tcp = self.tcp_pose(&self.state.q);
         let t = tcp.translation.vector;
         let qt = tcp.rotation.quaternion();
@@ -641,7 +646,7 @@ impl SimEnv {
             target: self.state.targets.target,
             interest,
             id_map: self.id_map.clone(),
-            state: self.state_buf.clone(),
+            state: Some(self.state_buf.clone()),
         })
     }
 
@@ -690,6 +695,44 @@ fn link_hulls() -> Result<Vec<(usize, SharedShape, Isometry3<f64>)>, SimError> {
     }
 }
 
+/// What [`SimEnv`]'s [`Env::snapshot`] keeps: the state, the episode's look and where the
+/// pixel noise stood before the last observation (the object shapes and views follow).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct SimSnapshot {
+    state: SimState,
+    look: EpisodeLook,
+    obs_rng: RngWords,
+    needs_reset: bool,
+    render: bool,
+}
+
+/// A ChaCha8 generator's position, exactly (its word position as two `u64`s: JSON numbers
+/// stop at 64 bits).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+struct RngWords {
+    seed: [u8; 32],
+    stream: u64,
+    word_pos: [u64; 2],
+}
+
+impl RngWords {
+    fn of(rng: &ChaCha8Rng) -> Self {
+        let w = rng.get_word_pos();
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: [(w >> 64) as u64, w as u64],
+        }
+    }
+
+    fn rng(&self) -> ChaCha8Rng {
+        let mut r = ChaCha8Rng::from_seed(self.seed);
+        r.set_stream(self.stream);
+        r.set_word_pos((u128::from(self.word_pos[0]) << 64) | u128::from(self.word_pos[1]));
+        r
+    }
+}
+
 impl Env for SimEnv {
     fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         match self.cfg.task {
@@ -702,6 +745,47 @@ impl Env for SimEnv {
 
     fn step(&mut self, action: &Action) -> Result<Step, SimError> {
         self.step_inner(action)
+    }
+
+    fn snapshot(&self) -> Option<EnvSnapshot> {
+        EnvSnapshot::of(&SimSnapshot {
+            state: self.state.clone(),
+            look: self.look,
+            obs_rng: RngWords::of(&self.obs_rng),
+            needs_reset: self.needs_reset,
+            render: self.render,
+        })
+        .ok()
+    }
+
+    fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<Observation, SimError> {
+        let s: SimSnapshot = snapshot.read()?;
+        let st = &s.state;
+        let cfg = &self.cfg;
+        if st.cubes != cfg.cubes
+            || st.plates != cfg.plates
+            || st.objects.len() != cfg.num_objects()
+            || st.targets.task != cfg.task
+        {
+            return Err(SimError::Snapshot(format!(
+                "a {:?} episode with {} cubes, {} plates and {} objects, but the config has \
+                 {:?}, {}, {} and {}",
+                st.targets.task,
+                st.cubes,
+                st.plates,
+                st.objects.len(),
+                cfg.task,
+                cfg.cubes,
+                cfg.plates,
+                cfg.num_objects()
+            )));
+        }
+        self.load_state(s.state);
+        self.needs_reset = s.needs_reset;
+        self.look = s.look;
+        self.render = s.render;
+        self.noise_rng = s.obs_rng.rng();
+        self.observe()
     }
 }
 

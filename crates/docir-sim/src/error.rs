@@ -100,6 +100,10 @@ pub enum SimError {
     /// The inverse kinematics of a control step failed (a non-finite target or joint state).
     #[error("inverse kinematics: {0}")]
     Kinematics(#[from] crate::kinematics::KinematicsError),
+    /// An environment snapshot could not be taken or restored (another environment's or
+    /// config's, or an environment that keeps none).
+    #[error("environment snapshot: {0}")]
+    Snapshot(String),
 }
 
 impl SimError {

@@ -9,11 +9,24 @@
 //! one in `final_obs` (needed to bootstrap values on truncation).
 
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
-use crate::api::{Action, Env, Observation, Step};
+use crate::api::{Action, Env, EnvSnapshot, Observation, Step};
 use crate::config::EnvConfig;
 use crate::env::SimEnv;
 use crate::error::SimError;
+
+/// What [`VecEnv::snapshot`] keeps: the seed scheme's position and every environment's
+/// state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VecEnvSnapshot {
+    /// The batch's base seed.
+    pub base_seed: u64,
+    /// Per environment, the index of its current episode.
+    pub episodes: Vec<u64>,
+    /// Per environment, its state.
+    pub envs: Vec<EnvSnapshot>,
+}
 
 /// `n` independent environments of any [`Env`] (by default [`SimEnv`]s).
 #[derive(Debug)]
@@ -111,6 +124,47 @@ impl<E: Env + Send> VecEnv<E> {
                 .map(|(env, s)| env.reset(s))
                 .collect()
         })
+    }
+
+    /// The batch's state between two steps, for [`VecEnv::restore`]; `None` if an
+    /// environment keeps no snapshot ([`Env::snapshot`]).
+    pub fn snapshot(&self) -> Option<VecEnvSnapshot> {
+        Some(VecEnvSnapshot {
+            base_seed: self.base_seed,
+            episodes: self.episodes.clone(),
+            envs: self
+                .envs
+                .iter()
+                .map(Env::snapshot)
+                .collect::<Option<Vec<_>>>()?,
+        })
+    }
+
+    /// Puts every environment and the seed scheme into `snapshot`'s state and returns the
+    /// observations they gave last, as [`VecEnv::reset`] returns the first ones: the next
+    /// [`VecEnv::step`] continues where the snapshot's batch was.
+    ///
+    /// # Errors
+    /// [`SimError::Snapshot`] for a snapshot of another number of environments; the first
+    /// environment's [`Env::restore`] error.
+    pub fn restore(&mut self, snapshot: &VecEnvSnapshot) -> Result<Vec<Observation>, SimError> {
+        let n = self.envs.len();
+        if snapshot.envs.len() != n || snapshot.episodes.len() != n {
+            return Err(SimError::Snapshot(format!(
+                "a snapshot of {} environments for a batch of {n}",
+                snapshot.envs.len()
+            )));
+        }
+        let envs = &mut self.envs;
+        let obs = Self::on_pool(self.pool.as_ref(), || {
+            envs.par_iter_mut()
+                .zip(&snapshot.envs)
+                .map(|(env, s)| env.restore(s))
+                .collect::<Result<Vec<_>, _>>()
+        })?;
+        self.base_seed = snapshot.base_seed;
+        self.episodes.clone_from(&snapshot.episodes);
+        Ok(obs)
     }
 
     /// Steps every environment with its action; an ended episode is reset at once with the

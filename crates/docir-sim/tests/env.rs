@@ -75,7 +75,7 @@ fn observation_shapes_and_ids() {
     }
     assert_eq!(obs.id_map.num_objects(), 5);
     assert!(obs.target < 3, "Pick targets a cube");
-    assert_eq!(obs.state.len(), cfg.state_dim());
+    assert_eq!(obs.state.as_ref().map(Vec::len), Some(cfg.state_dim()));
     let mut p = vec![0.0; Proprio::DIM];
     obs.proprio.write_to(&mut p);
     assert!(p.iter().all(|v| v.is_finite()));
@@ -121,6 +121,55 @@ fn step_before_reset_is_an_error() {
         env.step(&Action::default()),
         Err(SimError::NeedsReset)
     ));
+}
+
+#[test]
+fn a_restored_vec_env_continues_bit_for_bit() {
+    for task in [TaskKind::Pick, TaskKind::Place] {
+        let mut cfg = small_cfg(task);
+        // Pick: short episodes, so some end after the restore. Place: long enough for the
+        // expert's Pick that starts each episode.
+        cfg.max_steps = if task == TaskKind::Pick { 7 } else { 0 };
+        // Randomised looks and pixel noise: the restored batch renders the same noise.
+        cfg.randomisation = Some(docir_sim::config::DomainRandomisation::default());
+        assert!(cfg.randomisation.as_ref().unwrap().pixel_noise > 0.0);
+        let n = 3;
+        let acts = random_actions(n * 24, 5);
+        let (before, after) = acts.split_at(n * 10);
+        let mut a = VecEnv::new(cfg.clone(), n, 9).unwrap();
+        let mut last = a.reset().unwrap();
+        for chunk in before.chunks(n) {
+            last = a.step(chunk).unwrap().into_iter().map(|s| s.obs).collect();
+        }
+        // Through JSON text, as a checkpoint keeps it.
+        let text = serde_json::to_string(&a.snapshot().expect("SimEnv keeps snapshots")).unwrap();
+        let snap: docir_sim::vec_env::VecEnvSnapshot = serde_json::from_str(&text).unwrap();
+        let mut b = VecEnv::new(cfg.clone(), n, 12345).unwrap();
+        assert!(
+            b.restore(&snap).unwrap() == last,
+            "{task:?}: the last observations"
+        );
+        let mut ends = 0;
+        for chunk in after.chunks(n) {
+            let (sa, sb) = (a.step(chunk).unwrap(), b.step(chunk).unwrap());
+            ends += sa.iter().filter(|s| s.final_obs.is_some()).count();
+            assert!(sa == sb, "{task:?}: the steps after the restore");
+        }
+        if task == TaskKind::Pick {
+            assert!(
+                ends >= n,
+                "episodes ended (and restarted with the seed scheme)"
+            );
+        }
+        // Another batch size or scene is refused.
+        let mut c = VecEnv::new(cfg.clone(), n + 1, 9).unwrap();
+        assert!(matches!(c.restore(&snap), Err(SimError::Snapshot(_))));
+        let mut other = EnvConfig::with_scene(task, TargetMode::Varying, 2, 1);
+        other.width = 32;
+        other.height = 24;
+        let mut d = VecEnv::new(other, n, 9).unwrap();
+        assert!(matches!(d.restore(&snap), Err(SimError::Snapshot(_))));
+    }
 }
 
 #[test]
