@@ -88,10 +88,6 @@ struct Args {
     /// Episode step limit (0: the task default).
     #[arg(long)]
     max_steps: Option<u32>,
-    /// Least probability of either gripper state while training (0: plain Bernoulli); keeps
-    /// Place's release explored (`PolicyConfig::grip_floor`).
-    #[arg(long, default_value_t = 0.0)]
-    grip_floor: f32,
     /// Image encoder: compact | nature-cnn.
     #[arg(long, default_value = "compact")]
     encoder: String,
@@ -171,7 +167,6 @@ fn main() -> Result<()> {
     let mut spec = ObsSpec::new(a.method, env.width, env.height, env.num_objects());
     spec.state_dim = env.state_dim();
     let mut policy = PolicyConfig::new(spec);
-    policy.grip_floor = a.grip_floor;
     if a.encoder == "nature-cnn" {
         policy.encoder = EncoderConfig::nature_cnn(policy.obs.channels(), env.height, env.width);
     } else if a.encoder != "compact" {

@@ -47,14 +47,6 @@ pub struct PolicyConfig {
     pub hidden: Vec<usize>,
     /// Initial log standard deviation of the arm Gaussian.
     pub log_std_init: f32,
-    /// Least probability of either gripper state, in `[0, 0.5)`: the Bernoulli is
-    /// `floor + (1 − 2·floor)·sigmoid(logit)`. Place starts holding the cube, so early
-    /// training drives the logit to "closed" (dropping it anywhere costs reward) until the
-    /// release that would succeed over the target is no longer explored; a floor keeps it
-    /// sampled. `0` (the default, and what configs written before it mean) is the plain
-    /// Bernoulli; the deterministic action is the same either way (`logit > 0`).
-    #[serde(default)]
-    pub grip_floor: f32,
 }
 
 impl PolicyConfig {
@@ -69,7 +61,6 @@ impl PolicyConfig {
             id_embed_dim: 32,
             hidden: alloc::vec![512, 512],
             log_std_init: -0.5,
-            grip_floor: 0.0,
         }
     }
 
@@ -110,12 +101,6 @@ impl PolicyConfig {
         }
         if !self.log_std_init.is_finite() {
             return Err(PolicyError::Config("log_std_init must be finite".into()));
-        }
-        if !(0.0..0.5).contains(&self.grip_floor) {
-            return Err(PolicyError::Config(alloc::format!(
-                "grip_floor = {} must be in [0, 0.5)",
-                self.grip_floor
-            )));
         }
         let n = self.num_parameters()?;
         if n > MAX_PARAMETERS {
@@ -596,7 +581,7 @@ impl ActorCritic {
                 check_finite(&logit.to_vec1::<f32>()?, 1, |_| {
                     OutputComponent::GripperLogit
                 })?;
-                let p: Vec<f32> = self.grip_probability(&logit)?.to_vec1()?;
+                let p: Vec<f32> = candle_nn::ops::sigmoid(&logit)?.to_vec1()?;
                 let bits: Vec<f32> = p
                     .iter()
                     .map(|&p| if rng.random::<f32>() < p { 1.0 } else { 0.0 })
@@ -614,21 +599,10 @@ impl ActorCritic {
             .affine(1.0, -half_ln_2pi)?
             .sum(D::Minus1)?;
         let ent_arm = log_std.affine(1.0, 0.5 + half_ln_2pi)?.sum(D::Minus1)?;
-        let (lp_grip, ent_grip) = if self.cfg.grip_floor > 0.0 {
-            // log p(b) = b ln p + (1 - b) ln(1 - p); p is at least the floor either way.
-            let p = self.grip_probability(&logit)?;
-            let q = p.affine(-1.0, 1.0)?;
-            let (ln_p, ln_q) = (p.log()?, q.log()?);
-            let lp = ((&bit * &ln_p)? + (bit.affine(-1.0, 1.0)? * &ln_q)?)?;
-            let ent = ((&p * &ln_p)? + (&q * &ln_q)?)?.neg()?;
-            (lp, ent)
-        } else {
-            // Bernoulli on a logit l: log p(b) = b l - softplus(l); H = softplus(l) - l sigmoid(l).
-            let sp = softplus(&logit)?;
-            let lp = ((&bit * &logit)? - &sp)?;
-            let ent = (&sp - (&logit * candle_nn::ops::sigmoid(&logit)?)?)?;
-            (lp, ent)
-        };
+        // Bernoulli on a logit l: log p(b) = b l - softplus(l); H = softplus(l) - l sigmoid(l).
+        let sp = softplus(&logit)?;
+        let lp_grip = ((&bit * &logit)? - &sp)?;
+        let ent_grip = (&sp - (&logit * candle_nn::ops::sigmoid(&logit)?)?)?;
         Ok(ActionAndValue {
             action,
             logprob: (lp_arm + lp_grip)?,
@@ -655,18 +629,6 @@ impl ActorCritic {
             .zip(&logit)
             .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
             .collect())
-    }
-
-    /// The probability of "close" per sample: `sigmoid(logit)` lifted by the config's
-    /// `grip_floor` away from 0 and 1.
-    fn grip_probability(&self, logit: &Tensor) -> Result<Tensor> {
-        let p = candle_nn::ops::sigmoid(logit)?;
-        let f = f64::from(self.cfg.grip_floor);
-        Ok(if f > 0.0 {
-            p.affine(1.0 - 2.0 * f, f)?
-        } else {
-            p
-        })
     }
 
     /// The log-std parameter `[1, 3]` (for logging).
@@ -774,103 +736,6 @@ mod tests {
             .unwrap();
         let t = Tensor::from_slice(values, var.dims(), &Device::Cpu).unwrap();
         var.set(&t).unwrap();
-    }
-
-    /// `state_net` with a gripper floor, its gripper saturated to "closed".
-    fn closed_net(n: usize, floor: f32) -> (ActorCritic, ObsTensors) {
-        let mut spec = ObsSpec::new(Method::State, 8, 8, 2);
-        spec.state_dim = 5;
-        let mut cfg = PolicyConfig::new(spec.clone());
-        cfg.hidden = alloc::vec![16, 16];
-        cfg.proprio_hidden = 8;
-        cfg.grip_floor = floor;
-        let net = ActorCritic::new(cfg, &Device::Cpu, 1).unwrap();
-        poison(&net, "gripper.bias", &[40.0]);
-        let x = crate::obs::ObsBatch::zeros(&spec, n)
-            .to_tensors(&spec, &Device::Cpu)
-            .unwrap();
-        (net, x)
-    }
-
-    #[test]
-    fn a_grip_floor_keeps_opening_sampled_at_its_rate_and_scores_it() {
-        let n = 4000;
-        for floor in [0.0f32, 0.05] {
-            let (net, x) = closed_net(n, floor);
-            let mut rng = ChaCha8Rng::seed_from_u64(9);
-            let out = net.action_and_value(&x, None, Some(&mut rng)).unwrap();
-            let bits: Vec<f32> = out
-                .action
-                .narrow(1, ARM_DIM, 1)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let open = bits.iter().filter(|&&b| b == 0.0).count() as f64 / n as f64;
-            // Binomial(4000, 0.05): sd 0.0034.
-            assert!(
-                (open - f64::from(floor)).abs() < 0.015,
-                "floor {floor}: open {open}"
-            );
-            // The gripper part of the log-probability and entropy: re-score with the arm at its
-            // mean (then the arm part is the same for every row) and compare open vs closed.
-            let ent: Vec<f32> = out.entropy.to_vec1().unwrap();
-            let arm_ent = 3.0 * (0.5 + 0.5 * (2.0 * core::f64::consts::PI).ln() - 0.5);
-            let grip_ent = f64::from(ent[0]) - arm_ent;
-            let want = if floor > 0.0 {
-                let f = f64::from(floor);
-                -(f * f.ln() + (1.0 - f) * (1.0 - f).ln())
-            } else {
-                0.0
-            };
-            assert!(
-                (grip_ent - want).abs() < 1e-4,
-                "floor {floor}: {grip_ent} vs {want}"
-            );
-            if floor > 0.0 {
-                let (i_open, i_closed) = (
-                    bits.iter().position(|&b| b == 0.0).unwrap(),
-                    bits.iter().position(|&b| b == 1.0).unwrap(),
-                );
-                let mean = net.heads(&x).unwrap().0;
-                let a = Tensor::cat(
-                    &[
-                        mean.clone(),
-                        Tensor::from_slice(&bits, (n, 1), &Device::Cpu).unwrap(),
-                    ],
-                    1,
-                )
-                .unwrap();
-                let lp: Vec<f32> = net
-                    .action_and_value(&x, Some(&a), None)
-                    .unwrap()
-                    .logprob
-                    .to_vec1()
-                    .unwrap();
-                let diff = f64::from(lp[i_open] - lp[i_closed]);
-                let f = f64::from(floor);
-                assert!((diff - (f.ln() - (1.0 - f).ln())).abs() < 1e-4, "{diff}");
-            }
-            // The deterministic action is "close" with or without the floor.
-            assert!(net
-                .act_deterministic(&x)
-                .unwrap()
-                .iter()
-                .all(|a| a.gripper == 1.0));
-        }
-    }
-
-    #[test]
-    fn a_grip_floor_outside_its_range_is_refused() {
-        for bad in [-0.1f32, 0.5, 0.7, f32::NAN] {
-            let mut cfg = PolicyConfig::new(ObsSpec::new(Method::Docir, 64, 64, 3));
-            cfg.grip_floor = bad;
-            assert!(
-                matches!(cfg.validate(), Err(PolicyError::Config(m)) if m.contains("grip_floor")),
-                "{bad}"
-            );
-        }
     }
 
     #[test]
