@@ -691,33 +691,42 @@ fn mask<'py>(
                 .map_err(|e| value_err(e.to_string()))
         })
         .collect::<PyResult<Vec<_>>>()?;
+    // Row b of the batch through its own kernel, into its slice of one output buffer.
+    fn run<T: Copy + Default>(
+        kernels: &[Disentangler],
+        (rgb, seg): (&[u8], &[u16]),
+        (h, w, per): (usize, usize, usize),
+        apply: impl Fn(
+            &Disentangler,
+            &[u8],
+            &[u16],
+            usize,
+            usize,
+            &mut [T],
+        ) -> Result<(), docir_mask::MaskError>,
+    ) -> PyResult<Vec<T>> {
+        let mut out = vec![T::default(); kernels.len() * per];
+        for (b, (k, o)) in kernels.iter().zip(out.chunks_mut(per)).enumerate() {
+            let (px, rgb_px) = (h * w, h * w * 3);
+            apply(
+                k,
+                &rgb[b * rgb_px..(b + 1) * rgb_px],
+                &seg[b * px..(b + 1) * px],
+                w,
+                h,
+                o,
+            )
+            .map_err(|e| value_err(e.to_string()))?;
+        }
+        Ok(out)
+    }
     match dtype {
         "float32" => {
-            let mut out = vec![0f32; batch * per];
-            for (b, (k, o)) in kernels.iter().zip(out.chunks_mut(per)).enumerate() {
-                k.apply_f32(
-                    &rgb[b * h * w * 3..(b + 1) * h * w * 3],
-                    &seg[b * h * w..(b + 1) * h * w],
-                    w,
-                    h,
-                    o,
-                )
-                .map_err(|e| value_err(e.to_string()))?;
-            }
+            let out = run(&kernels, (rgb, seg), (h, w, per), Disentangler::apply_f32)?;
             Ok(PyArray1::from_vec(py, out).reshape(shape)?.into_any())
         }
         "uint8" => {
-            let mut out = vec![0u8; batch * per];
-            for (b, (k, o)) in kernels.iter().zip(out.chunks_mut(per)).enumerate() {
-                k.apply_u8(
-                    &rgb[b * h * w * 3..(b + 1) * h * w * 3],
-                    &seg[b * h * w..(b + 1) * h * w],
-                    w,
-                    h,
-                    o,
-                )
-                .map_err(|e| value_err(e.to_string()))?;
-            }
+            let out = run(&kernels, (rgb, seg), (h, w, per), Disentangler::apply_u8)?;
             Ok(PyArray1::from_vec(py, out).reshape(shape)?.into_any())
         }
         other => Err(value_err(format!(

@@ -469,6 +469,25 @@ pub(crate) struct BlockParams<'a> {
     pub heads: usize,
 }
 
+/// The contiguous `f32` data of CPU tensors, borrowed from their storage guards (taken with
+/// `Tensor::storage_and_layout`); `None` when any is on another device, of another dtype or
+/// not contiguous, and the caller falls back to candle's ops.
+pub(crate) fn cpu_f32_slices<'a, G: core::ops::Deref<Target = candle_core::Storage>>(
+    guards: &'a [(G, &Layout)],
+) -> Option<Vec<&'a [f32]>> {
+    guards
+        .iter()
+        .map(
+            |(storage, layout)| match (&**storage, layout.contiguous_offsets()) {
+                (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((from, to))) => {
+                    v.get(from..to)
+                }
+                _ => None,
+            },
+        )
+        .collect()
+}
+
 /// A DINOv2 block on `x[b × n × c]`: `x + ls1·attn(norm1 x)`, then `+ ls2·mlp(norm2 ·)`.
 pub(crate) fn block_forward(
     x: &[f32],

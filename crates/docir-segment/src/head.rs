@@ -2,7 +2,7 @@
 //! fused with two 3×3 convolutions over the full-resolution RGB. The RGB branch keeps small
 //! objects and boundaries that patch-sized logits alone would make blocky.
 
-use candle_core::{CpuStorage, DType, Device, Storage, Tensor};
+use candle_core::{DType, Device, Tensor};
 
 use crate::config::SegmenterConfig;
 use crate::error::Result;
@@ -152,18 +152,9 @@ impl Decoder {
         let stem = self.stem1.b.dim(0)?;
         let out = self.fuse.b.dim(0)?;
         let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
-        let mut s: Vec<&[f32]> = Vec::with_capacity(guards.len());
-        for (storage, layout) in &guards {
-            let (Storage::Cpu(CpuStorage::F32(v)), Some((from, to))) =
-                (&**storage, layout.contiguous_offsets())
-            else {
-                return Ok(None);
-            };
-            match v.get(from..to) {
-                Some(v) => s.push(v),
-                None => return Ok(None),
-            }
-        }
+        let Some(s) = fused::cpu_f32_slices(&guards) else {
+            return Ok(None);
+        };
         let px = b * h * w;
         let mut s1 = vec![0f32; px * stem];
         fused::conv3x3(&mut s1, &[(s[1], 3)], s[2], s[3], (b, h, w), true)?;

@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::sync::{Mutex, OnceLock};
 
-use candle_core::{CpuStorage, DType, IndexOp, Storage, Tensor, D};
+use candle_core::{DType, IndexOp, Tensor, D};
 
 use crate::config::VitConfig;
 use crate::error::{Result, SegmentError};
@@ -222,18 +222,9 @@ impl Block {
             }
         };
         let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
-        let mut s: Vec<&[f32]> = Vec::with_capacity(guards.len());
-        for (storage, layout) in &guards {
-            let (Storage::Cpu(CpuStorage::F32(v)), Some((from, to))) =
-                (&**storage, layout.contiguous_offsets())
-            else {
-                return Ok(None);
-            };
-            match v.get(from..to) {
-                Some(v) => s.push(v),
-                None => return Ok(None),
-            }
-        }
+        let Some(s) = fused::cpu_f32_slices(&guards) else {
+            return Ok(None);
+        };
         let p = fused::BlockParams {
             norm1_w: s[1],
             norm1_b: s[2],
