@@ -23,7 +23,7 @@ use anyhow::Result;
 use clap::Parser;
 use docir::video::Recorder;
 use docir_policy::checkpoint::{load_policy, resolve};
-use docir_policy::eval::{evaluate_episodes, SeedSet};
+use docir_policy::eval::{evaluate_episodes_with, ActionMode, SeedSet};
 use docir_policy::PolicyError;
 use docir_sim::config::OodMode;
 use docir_sim::env::SimEnv;
@@ -57,6 +57,10 @@ struct Args {
     /// displaced, closest approach, failure) to this file, one JSON object per line.
     #[arg(long)]
     outcomes: Option<PathBuf>,
+    /// Actions: deterministic (the arm mean, the more likely gripper state; what results
+    /// report) | sampled (from the policy as in training, seeded by each episode's seed).
+    #[arg(long, default_value = "deterministic")]
+    actions: ActionMode,
     /// Write the first `--gif-episodes` episodes as animated GIFs into this folder.
     #[arg(long)]
     gif: Option<PathBuf>,
@@ -101,7 +105,8 @@ fn main() -> Result<()> {
         })
         .collect::<Result<Vec<_>, _>>()?;
     let t0 = std::time::Instant::now();
-    let (r, episodes) = evaluate_episodes(&agent, &mut envs, a.episodes, a.seeds, first)?;
+    let (r, episodes) =
+        evaluate_episodes_with(&agent, &mut envs, a.episodes, a.seeds, first, a.actions)?;
     let secs = t0.elapsed().as_secs_f64();
     if let Some(dir) = &a.gif {
         std::fs::create_dir_all(dir)
@@ -175,6 +180,7 @@ fn main() -> Result<()> {
         "checkpoint": a.checkpoint.display().to_string(),
         "resolved": resolved.display().to_string(),
         "seeds": r.seeds.name(),
+        "actions": a.actions.name(),
         "first_index": r.first_index,
         "envs": envs.len(),
         "episode_digest": format!("{digest:016x}"),

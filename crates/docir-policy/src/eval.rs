@@ -32,10 +32,12 @@
 use alloc::vec::Vec;
 
 use docir_sim::env::{Action, Env, Observation};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::actor_critic::ActorCritic;
+use crate::actor_critic::{to_env_action, ActorCritic};
 use crate::obs::{ObsBatch, ObsEncoder};
 use crate::{PolicyError, Result};
 
@@ -212,6 +214,8 @@ struct Slot {
     /// Position of the episode in this evaluation (0-based).
     k: usize,
     obs: Observation,
+    /// Its sampled actions' generator ([`ActionMode::Sampled`]).
+    rng: ChaCha8Rng,
     ret: f64,
     len: u32,
     success: bool,
@@ -221,10 +225,11 @@ struct Slot {
 }
 
 impl Slot {
-    fn new(k: usize, obs: Observation) -> Self {
+    fn new(k: usize, seed: u64, obs: Observation) -> Self {
         Slot {
             k,
             obs,
+            rng: episode_rng(seed),
             ret: 0.0,
             len: 0,
             success: false,
@@ -265,16 +270,71 @@ pub fn evaluate_set<E: Env + Send>(
     evaluate_episodes(agent, envs, episodes, seeds, first_index).map(|(r, _)| r)
 }
 
-/// The deterministic action of each observation, each forwarded alone so that it does not
-/// depend on what else is in the batch; rows in parallel.
-fn act_each(agent: &ActorCritic, rows: &[ObsBatch]) -> Result<Vec<Action>> {
-    let spec = &agent.config().obs;
+/// How an evaluation picks the policy's actions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ActionMode {
+    /// The arm's mean and the more likely gripper state: what results report.
+    #[default]
+    Deterministic,
+    /// Sampled from the policy as in training, from a generator seeded by each episode's
+    /// seed: as reproducible as the deterministic mode, and as independent of the env count.
+    /// It measures what training's success rate counts, which a policy that releases by
+    /// chance (Place) reaches while its deterministic action does not.
+    Sampled,
+}
 
+impl ActionMode {
+    /// `deterministic` or `sampled`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            ActionMode::Deterministic => "deterministic",
+            ActionMode::Sampled => "sampled",
+        }
+    }
+}
+
+impl core::str::FromStr for ActionMode {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "deterministic" => Ok(ActionMode::Deterministic),
+            "sampled" => Ok(ActionMode::Sampled),
+            other => Err(PolicyError::Config(alloc::format!(
+                "unknown action mode {other:?} (deterministic | sampled)"
+            ))),
+        }
+    }
+}
+
+/// The generator of an episode's sampled actions: its seed, mixed so that it is not the
+/// env's own stream.
+fn episode_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15)
+}
+
+/// The action of each observation, each forwarded alone so that it does not depend on what
+/// else is in the batch; rows in parallel, each sampled (if at all) from its own episode's
+/// generator.
+fn act_each(
+    agent: &ActorCritic,
+    rows: &[ObsBatch],
+    rngs: &mut [&mut ChaCha8Rng],
+    mode: ActionMode,
+) -> Result<Vec<Action>> {
+    let spec = &agent.config().obs;
     rows.par_iter()
-        .map(|b| {
-            let mut a = agent.act_deterministic(&b.to_tensors(spec, agent.device())?)?;
-            a.pop()
-                .ok_or_else(|| PolicyError::Config("the policy returned no action".into()))
+        .zip(rngs.par_iter_mut())
+        .map(|(b, rng)| {
+            let x = b.to_tensors(spec, agent.device())?;
+            let a = match mode {
+                ActionMode::Deterministic => agent.act_deterministic(&x)?.pop(),
+                ActionMode::Sampled => {
+                    let out = agent.action_and_value(&x, None, Some(&mut **rng))?;
+                    let v: Vec<f32> = out.action.flatten_all()?.to_vec1()?;
+                    (v.len() == crate::actor_critic::ACTION_DIM).then(|| to_env_action(&v))
+                }
+            };
+            a.ok_or_else(|| PolicyError::Config("the policy returned no action".into()))
         })
         .collect()
 }
@@ -289,6 +349,28 @@ pub fn evaluate_episodes<E: Env + Send>(
     episodes: usize,
     seeds: SeedSet,
     first_index: u64,
+) -> Result<(EvalResult, Vec<EpisodeOutcome>)> {
+    evaluate_episodes_with(
+        agent,
+        envs,
+        episodes,
+        seeds,
+        first_index,
+        ActionMode::Deterministic,
+    )
+}
+
+/// As [`evaluate_episodes`], with the actions picked by `mode`.
+///
+/// # Errors
+/// As [`evaluate_set`].
+pub fn evaluate_episodes_with<E: Env + Send>(
+    agent: &ActorCritic,
+    envs: &mut [E],
+    episodes: usize,
+    seeds: SeedSet,
+    first_index: u64,
+    mode: ActionMode,
 ) -> Result<(EvalResult, Vec<EpisodeOutcome>)> {
     if envs.is_empty() || episodes == 0 {
         return Err(PolicyError::Config(
@@ -314,7 +396,7 @@ pub fn evaluate_episodes<E: Env + Send>(
     for env in envs.iter_mut() {
         if next < episodes {
             let obs = env.reset(seed_of(next)).map_err(sim)?;
-            slots.push(Some(Slot::new(next, obs)));
+            slots.push(Some(Slot::new(next, seed_of(next), obs)));
             next += 1;
         } else {
             slots.push(None);
@@ -331,7 +413,11 @@ pub fn evaluate_episodes<E: Env + Send>(
                 rows.push(b);
             }
         }
-        let actions = act_each(agent, &rows)?;
+        let mut rngs: Vec<&mut ChaCha8Rng> = slots
+            .iter_mut()
+            .filter_map(|s| s.as_mut().map(|s| &mut s.rng))
+            .collect();
+        let actions = act_each(agent, &rows, &mut rngs, mode)?;
         let mut act_of = alloc::vec![None; envs.len()];
         for (&i, a) in active.iter().zip(actions) {
             act_of[i] = Some(a);
@@ -366,7 +452,7 @@ pub fn evaluate_episodes<E: Env + Send>(
                 });
                 if next < episodes {
                     let obs = envs[i].reset(seed_of(next)).map_err(sim)?;
-                    *slot = Slot::new(next, obs);
+                    *slot = Slot::new(next, seed_of(next), obs);
                     next += 1;
                 } else {
                     slots[i] = None;
@@ -485,6 +571,35 @@ mod tests {
             let (_, sel) = evaluate_episodes(&agent, &mut envs, 40, SeedSet::Selection, 5).unwrap();
             assert_ne!(sel, e1);
         }
+    }
+
+    #[test]
+    fn sampled_actions_are_reproducible_pool_independent_and_not_the_deterministic_ones() {
+        let (agent, env) = tiny_policy(Method::State);
+        let run = |n: usize, mode: ActionMode| {
+            let mut envs: Vec<ReachEnv> = (0..n).map(|_| ReachEnv::new(env)).collect();
+            evaluate_episodes_with(&agent, &mut envs, 30, SeedSet::Test, 0, mode).unwrap()
+        };
+        let (r1, e1) = run(1, ActionMode::Sampled);
+        for n in [3, 30] {
+            assert_eq!(run(n, ActionMode::Sampled), (r1, e1.clone()), "{n} envs");
+        }
+        let (_, det) = run(4, ActionMode::Deterministic);
+        assert_eq!(det, run(4, ActionMode::Deterministic).1);
+        // Same episodes (seeds), other actions: the returns differ.
+        assert_eq!(
+            det.iter().map(|o| o.seed).collect::<Vec<_>>(),
+            e1.iter().map(|o| o.seed).collect::<Vec<_>>()
+        );
+        assert_ne!(
+            det.iter().map(|o| o.ret).collect::<Vec<_>>(),
+            e1.iter().map(|o| o.ret).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            "sampled".parse::<ActionMode>().unwrap(),
+            ActionMode::Sampled
+        );
+        assert!("greedy".parse::<ActionMode>().is_err());
     }
 
     #[test]
