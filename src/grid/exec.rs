@@ -148,8 +148,9 @@ fn train(
     let Some(_lock) = RunLock::try_take(&dir)? else {
         return Ok(JobOutcome::Busy);
     };
-    // Whatever a killed attempt left, a half-written result is not a result.
-    if read_result(&dir).is_ok_and(|r| r.matches(k)) {
+    // Whatever a killed attempt left, a half-written result is not a result; a result short
+    // of the spec's budget is continued from the run's checkpoints.
+    if read_result(&dir).is_ok_and(|r| spec.is_final(k, &r)) {
         return Ok(JobOutcome::AlreadyDone);
     }
     let opts = run_options(spec, k);

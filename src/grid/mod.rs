@@ -700,10 +700,20 @@ impl GridSpec {
         }
     }
 
-    /// Whether `job` has finished (its result is complete and valid).
+    /// Whether `r` is `k`'s final result: its own ([`RunResult::matches`]) and trained to the
+    /// spec's budget (within one rollout: a run stops at its last whole rollout). A result
+    /// short of a budget raised since is not: the run resumes from its checkpoints to the new
+    /// budget (the learning rate's linear decay then continues over the longer run).
+    pub fn is_final(&self, k: &RunKey, r: &RunResult) -> bool {
+        let p = exec::run_options(self, k).ppo;
+        let batch = (p.num_envs * p.num_steps) as u64;
+        r.matches(k) && r.env_steps + batch > self.budget_of(k)
+    }
+
+    /// Whether `job` has finished (its result is complete, valid and final).
     pub fn is_done(&self, job: &Job) -> bool {
         match job {
-            Job::Train(k) => read_result(&self.run_dir(k)).is_ok_and(|r| r.matches(k)),
+            Job::Train(k) => read_result(&self.run_dir(k)).is_ok_and(|r| self.is_final(k, &r)),
             Job::Bank(c) => docir_sim::StateBank::load(&self.bank_path(c))
                 .is_ok_and(|b| b.states.len() >= self.bank.states.min(1)),
         }
@@ -868,7 +878,8 @@ pub enum RunState {
 pub fn run_state(spec: &GridSpec, k: &RunKey) -> RunState {
     let dir = spec.run_dir(k);
     match read_result(&dir) {
-        Ok(r) if r.matches(k) => RunState::Done(Box::new(r)),
+        Ok(r) if spec.is_final(k, &r) => RunState::Done(Box::new(r)),
+        Ok(r) if r.matches(k) => RunState::Partial(r.env_steps),
         _ => match last_metrics_step(&dir) {
             Some(s) => RunState::Partial(s),
             None => RunState::Pending,
@@ -1326,6 +1337,46 @@ time = "01:00:00"
             e.to_string().contains("bogus") || e.to_string().contains("unknown"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_result_short_of_a_raised_budget_is_not_final() {
+        let dir = std::env::temp_dir().join(format!("docir-grid-budget-{}", std::process::id()));
+        let mut spec = smoke();
+        spec.out = dir.clone();
+        let k = spec.runs()[0];
+        let p = exec::run_options(&spec, &k).ppo;
+        let batch = (p.num_envs * p.num_steps) as u64;
+        // Trained to the budget's last whole rollout.
+        let steps = spec.budget_of(&k) / batch * batch;
+        let r = RunResult {
+            task: task_name(k.task).into(),
+            target: target_name(k.target).into(),
+            cubes: k.cubes,
+            plates: k.plates,
+            method: k.method.name().into(),
+            seed: k.seed,
+            env_steps: steps,
+            wall_clock_s: 1.0,
+            best_step: steps,
+            selection_success: 0.5,
+            test_episodes: 10,
+            test_successes: 5,
+            success: 0.5,
+            mean_length: 20.0,
+            reward: k.reward().into(),
+        };
+        fs::create_dir_all(spec.run_dir(&k)).unwrap();
+        write_result(&spec.run_dir(&k), &r).unwrap();
+        assert!(spec.is_final(&k, &r));
+        assert!(spec.is_done(&Job::Train(k)));
+        assert!(matches!(run_state(&spec, &k), RunState::Done(_)));
+        // The budget grows by more than a rollout: the run is to be continued.
+        spec.budget.pick += 2 * batch;
+        assert!(!spec.is_final(&k, &r));
+        assert!(!spec.is_done(&Job::Train(k)));
+        assert_eq!(run_state(&spec, &k), RunState::Partial(steps));
+        fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
