@@ -2,7 +2,7 @@
 //! domain-randomised sim dataset, and measure latency.
 //!
 //! ```text
-//! cargo run --release --example segment -- finetune --data DIR --out DIR [--backbone FILE] [--config small|vits14]
+//! cargo run --release --example segment -- finetune --data DIR --out DIR [--backbone FILE] [--config small|vits14] [--interpolate-offset original|hf|N]
 //! cargo run --release --example segment -- eval --checkpoint DIR --data DIR
 //! cargo run --release --example segment -- predict --checkpoint DIR --image PNG --out PNG
 //! cargo run --release --example segment -- convert --frames DIR --masks DIR --classes FILE --out DIR [--size WxH]
@@ -57,6 +57,11 @@ enum Cmd {
         /// Backbone configuration.
         #[arg(long, value_enum, default_value = "small")]
         config: Preset,
+        /// Position-embedding interpolation offset: `original` (0.1, the DINOv2 release),
+        /// `hf` (0, Hugging Face transformers) or a number; default: follow --backbone's
+        /// naming (0.1 without one). Stored in the checkpoint.
+        #[arg(long)]
+        interpolate_offset: Option<String>,
         /// A separate held-out dataset; otherwise --held-out of --data is held out.
         #[arg(long)]
         val: Option<PathBuf>,
@@ -223,6 +228,7 @@ fn main() -> Result<()> {
             out,
             backbone,
             config,
+            interpolate_offset,
             val,
             held_out,
             train,
@@ -238,7 +244,23 @@ fn main() -> Result<()> {
             quiet,
         } => {
             let ds = Dataset::load(&data)?;
-            let cfg = config_for(config, ds.classes.clone(), ds.width, ds.height)?;
+            let mut cfg = config_for(config, ds.classes.clone(), ds.width, ds.height)?;
+            if let Some(o) = interpolate_offset.as_deref() {
+                let offset = match o {
+                    "original" => docir_segment::ORIGINAL_INTERPOLATE_OFFSET,
+                    "hf" => docir_segment::HUGGING_FACE_INTERPOLATE_OFFSET,
+                    n => n
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|v| v.is_finite())
+                        .ok_or_else(|| {
+                            anyhow::anyhow!(
+                                "--interpolate-offset {n:?}: original, hf or a finite number"
+                            )
+                        })?,
+                };
+                cfg.backbone = cfg.backbone.with_interpolate_offset(Some(offset));
+            }
             let trainable = match train {
                 Some(t) => parse_trainable(&t)?,
                 None if backbone.is_some() => Trainable::Head,
