@@ -10,7 +10,7 @@
 
 use docir_mask::{Disentangler, Grouping, IdMap, MaskOptions, SegId};
 use docir_sim::api::{Action, Env, Observation, Step};
-use docir_sim::video::{write_gif as write_gif_file, RgbFrame, VideoError};
+use docir_sim::video::{hstack, write_gif as write_gif_file, RgbFrame, VideoError};
 use docir_sim::{EnvConfig, SimEnv, SimError};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
@@ -123,17 +123,13 @@ fn step_info<'py>(py: Python<'py>, s: &Step) -> PyResult<Bound<'py, PyDict>> {
 
 /// Both views side by side, `(height, 2 * width, 3)`; black where rendering is off.
 fn side_by_side(obs: &Observation, width: usize, height: usize) -> Vec<u8> {
-    let mut out = vec![0u8; height * 2 * width * 3];
-    for (k, v) in [&obs.base, &obs.wrist].into_iter().enumerate() {
-        if v.rgb.len() != width * height * 3 {
-            continue;
-        }
-        for y in 0..height {
-            let dst = (y * 2 * width + k * width) * 3;
-            out[dst..dst + width * 3].copy_from_slice(&v.rgb[y * width * 3..(y + 1) * width * 3]);
-        }
-    }
-    out
+    // The config's size, not the views' own: a view without pixels stays a black tile.
+    let tiles = [&obs.base, &obs.wrist].map(|v| RgbFrame {
+        width,
+        height,
+        rgb: &v.rgb,
+    });
+    hstack(&tiles, 0).2
 }
 
 fn copy_if_sized<T: Copy>(dst: &mut [T], src: &[T]) {
