@@ -80,14 +80,19 @@ pub fn env_config(spec: &GridSpec, k: &RunKey) -> EnvConfig {
     env
 }
 
-/// The training options of a run.
+/// The training options of a run, to its current budget ([`GridSpec::budget_of`]).
 pub fn run_options(spec: &GridSpec, k: &RunKey) -> RunOptions {
+    run_options_with_budget(spec, k, spec.budget_of(k))
+}
+
+/// The training options of a run trained to `total_timesteps`.
+pub fn run_options_with_budget(spec: &GridSpec, k: &RunKey, total_timesteps: u64) -> RunOptions {
     let env = env_config(spec, k);
     let mut obs = ObsSpec::new(k.method, env.width, env.height, env.num_objects());
     obs.state_dim = env.state_dim();
     let policy = PolicyConfig::new(obs);
     let mut ppo = PpoConfig {
-        total_timesteps: spec.budget_of(k),
+        total_timesteps,
         seed: k.seed,
         ..PpoConfig::default()
     };
@@ -153,12 +158,17 @@ fn train(
     if read_result(&dir).is_ok_and(|r| spec.is_final(k, &r)) {
         return Ok(JobOutcome::AlreadyDone);
     }
-    let opts = run_options(spec, k);
+    let budget = spec.budget_of(k);
+    let opts = run_options_with_budget(spec, k, budget);
     let resume = dir.join("run.json").exists();
     log(&format!(
-        "{job}: {} to {} env steps",
+        "{job}: {} to {budget} env steps{}",
         if resume { "resuming" } else { "training" },
-        spec.budget_of(k)
+        if budget > spec.base_budget(k) {
+            " (extended: still rising below the spec's `budget.extend.until`)"
+        } else {
+            ""
+        }
     ));
     let mut last_logged = 0u64;
     let summary = run(

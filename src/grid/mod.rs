@@ -73,13 +73,34 @@ fn io_err(path: &Path, e: impl fmt::Display) -> GridError {
 }
 
 /// Env-step budget per task.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Budget {
     /// Env steps of a Pick run.
     pub pick: u64,
     /// Env steps of a Place run.
     pub place: u64,
+    /// Runs still learning at their budget go on (none when absent).
+    #[serde(default)]
+    pub extend: Option<Extend>,
+}
+
+/// When a run that reached its budget goes on: its best selection success is below `until`
+/// and it was found within the last `step` env steps (the curve is still rising). It then
+/// continues from its checkpoints by `step` env steps at a time, up to `pick_max` /
+/// `place_max`. A run whose curve is flat (a method that does not learn the cell) stops at
+/// its budget, so the baselines are not given steps that would not change their row.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Extend {
+    /// Selection success at which a run has converged enough (0, 1].
+    pub until: f64,
+    /// Env steps added each time.
+    pub step: u64,
+    /// Most env steps of a Pick run.
+    pub pick_max: u64,
+    /// Most env steps of a Place run.
+    pub place_max: u64,
 }
 
 /// Evaluation cadence and episode counts.
@@ -510,6 +531,20 @@ impl GridSpec {
         if tasks.contains(&TaskKind::Pick) && self.budget.pick == 0 {
             return bad("budget.pick is 0".into());
         }
+        if let Some(x) = self.budget.extend {
+            if !(x.until > 0.0 && x.until <= 1.0) {
+                return bad(format!("budget.extend.until {} (in (0, 1])", x.until));
+            }
+            if x.step == 0 {
+                return bad("budget.extend.step is 0".into());
+            }
+            if x.pick_max < self.budget.pick || x.place_max < self.budget.place {
+                return bad(format!(
+                    "budget.extend: pick_max {} / place_max {} below the budget {} / {}",
+                    x.pick_max, x.place_max, self.budget.pick, self.budget.place
+                ));
+            }
+        }
         if tasks.contains(&TaskKind::Place) {
             if self.budget.place == 0 {
                 return bad("budget.place is 0".into());
@@ -596,14 +631,20 @@ impl GridSpec {
 
     /// Every job in the order a local pool starts them when it can: DOCIR's Pick runs, the
     /// banks and DOCIR's Place runs first (the table's main rows fill in), then the other
-    /// methods'.
+    /// methods' seed by seed, so that every baseline cell has a first seed before any has a
+    /// second.
     pub fn jobs_by_priority(&self) -> Vec<Job> {
         let docir = |j: &Job| match j {
             Job::Train(k) => k.method == Method::Docir,
             Job::Bank(_) => true,
         };
         let all = self.jobs();
-        let (first, rest): (Vec<Job>, Vec<Job>) = all.into_iter().partition(docir);
+        let (first, mut rest): (Vec<Job>, Vec<Job>) = all.into_iter().partition(docir);
+        // Stable: within a seed, the stage order (Pick before Place) and the spec's order stay.
+        rest.sort_by_key(|j| match j {
+            Job::Train(k) => k.seed,
+            Job::Bank(_) => 0,
+        });
         first.into_iter().chain(rest).collect()
     }
 
@@ -692,22 +733,65 @@ impl GridSpec {
             .join(format!("{}.json", bank_cell(c).dir_name()))
     }
 
-    /// The env steps of a run.
-    pub fn budget_of(&self, k: &RunKey) -> u64 {
+    /// The spec's env steps for a run before any extension.
+    pub fn base_budget(&self, k: &RunKey) -> u64 {
         match k.task {
             TaskKind::Pick => self.budget.pick,
             TaskKind::Place => self.budget.place,
         }
     }
 
+    /// The env steps a run trains to now: its base budget, or, for a run whose result on
+    /// disk qualifies for [`Extend`], its next extension.
+    pub fn budget_of(&self, k: &RunKey) -> u64 {
+        self.budget_after(k, read_result(&self.run_dir(k)).ok().as_ref())
+    }
+
+    /// The env steps a run with result `prior` (if any) trains to: the base budget until a
+    /// result reaches it; then, under `budget.extend`, the next level of `step` above the
+    /// one reached while the result is below `until` and its best is recent, up to the
+    /// maximum; else the level reached (so the result is final).
+    pub fn budget_after(&self, k: &RunKey, prior: Option<&RunResult>) -> u64 {
+        let base = self.base_budget(k);
+        let (Some(x), Some(r)) = (self.budget.extend, prior) else {
+            return base;
+        };
+        let batch = self.batch_of(k);
+        // A run stops at its last whole rollout: within one batch of a level is at it.
+        let reached = |b: u64| r.env_steps + batch > b;
+        if !r.matches(k) || !reached(base) {
+            return base;
+        }
+        let max = match k.task {
+            TaskKind::Pick => x.pick_max,
+            TaskKind::Place => x.place_max,
+        }
+        .max(base);
+        let mut level = base;
+        while level < max && reached((level + x.step).min(max)) {
+            level = (level + x.step).min(max);
+        }
+        let rising = r.best_step + x.step > r.env_steps;
+        if level < max && r.selection_success < x.until && rising {
+            (level + x.step).min(max)
+        } else {
+            level
+        }
+    }
+
+    /// Env steps per rollout of a run.
+    fn batch_of(&self, k: &RunKey) -> u64 {
+        let p = exec::run_options_with_budget(self, k, 0).ppo;
+        (p.num_envs * p.num_steps) as u64
+    }
+
     /// Whether `r` is `k`'s final result: its own ([`RunResult::matches`]) and trained to the
-    /// spec's budget (within one rollout: a run stops at its last whole rollout). A result
-    /// short of a budget raised since is not: the run resumes from its checkpoints to the new
-    /// budget (the learning rate's linear decay then continues over the longer run).
+    /// spec's budget (within one rollout: a run stops at its last whole rollout), extensions
+    /// included. A result short of a budget raised since is not: the run resumes from its
+    /// checkpoints to the new budget (the learning rate's linear decay then continues over
+    /// the longer run).
     pub fn is_final(&self, k: &RunKey, r: &RunResult) -> bool {
-        let p = exec::run_options(self, k).ppo;
-        let batch = (p.num_envs * p.num_steps) as u64;
-        r.matches(k) && r.env_steps + batch > self.budget_of(k)
+        r.matches(k) && r.env_steps + self.batch_of(k) > self.budget_after(k, Some(r))
     }
 
     /// Whether `job` has finished (its result is complete, valid and final).
@@ -1312,6 +1396,40 @@ time = "01:00:00"
     }
 
     #[test]
+    fn baselines_get_a_first_seed_everywhere_before_a_second() {
+        let s = smoke();
+        let order: Vec<RunKey> = s
+            .jobs_by_priority()
+            .into_iter()
+            .filter_map(|j| match j {
+                Job::Train(k) if k.method != Method::Docir => Some(k),
+                _ => None,
+            })
+            .collect();
+        assert!(!order.is_empty());
+        let first_s2 = order.iter().position(|k| k.seed != order[0].seed).unwrap();
+        assert!(order[first_s2..].iter().all(|k| k.seed != order[0].seed));
+        // Within a seed, a cell's Pick run comes before its Place run.
+        let pick = order.iter().position(|k| k.task == TaskKind::Pick).unwrap();
+        let place = order
+            .iter()
+            .position(|k| k.task == TaskKind::Place)
+            .unwrap();
+        assert!(pick < place && place < first_s2);
+        // DOCIR's jobs all come before any baseline's.
+        let jobs = s.jobs_by_priority();
+        let last_docir = jobs
+            .iter()
+            .rposition(|j| matches!(j, Job::Train(k) if k.method == Method::Docir))
+            .unwrap();
+        let first_base = jobs
+            .iter()
+            .position(|j| matches!(j, Job::Train(k) if k.method != Method::Docir))
+            .unwrap();
+        assert!(last_docir < first_base);
+    }
+
+    #[test]
     fn bad_specs_fail_before_anything_starts() {
         type Edit = fn(&mut GridSpec);
         let cases: [(&str, Edit); 8] = [
@@ -1377,6 +1495,71 @@ time = "01:00:00"
         assert!(!spec.is_done(&Job::Train(k)));
         assert_eq!(run_state(&spec, &k), RunState::Partial(steps));
         fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_run_still_rising_below_until_is_extended_up_to_its_maximum() {
+        let mut spec = smoke();
+        let k = spec.runs()[0];
+        let batch = spec.batch_of(&k);
+        spec.budget.pick = 20 * batch;
+        let base = spec.base_budget(&k);
+        spec.budget.extend = Some(Extend {
+            until: 0.9,
+            step: 4 * batch,
+            pick_max: base + 10 * batch,
+            place_max: spec.budget.place,
+        });
+        spec.validate().unwrap();
+        let at = |steps: u64, best_step: u64, selection: f64| RunResult {
+            task: task_name(k.task).into(),
+            target: target_name(k.target).into(),
+            cubes: k.cubes,
+            plates: k.plates,
+            method: k.method.name().into(),
+            seed: k.seed,
+            env_steps: steps / batch * batch,
+            wall_clock_s: 1.0,
+            best_step,
+            selection_success: selection,
+            test_episodes: 10,
+            test_successes: 5,
+            success: 0.5,
+            mean_length: 20.0,
+            reward: k.reward().into(),
+        };
+        let x = spec.budget.extend.unwrap();
+        // No result yet, or short of the base budget: the base budget.
+        assert_eq!(spec.budget_after(&k, None), base);
+        assert_eq!(spec.budget_after(&k, Some(&at(base / 2, 0, 0.1))), base);
+        // At the budget, below `until`, best at the end: one step more, not final.
+        let r = at(base, base / batch * batch, 0.5);
+        assert_eq!(spec.budget_after(&k, Some(&r)), base + x.step);
+        assert!(!spec.is_final(&k, &r));
+        // Converged, or flat (best long ago): final at the budget.
+        assert!(spec.is_final(&k, &at(base, base / batch * batch, 0.95)));
+        assert!(spec.is_final(&k, &at(base, 0, 0.0)));
+        // Each extension goes one step further while the curve rises, and stops at the max.
+        let r = at(base + x.step, base + x.step - batch, 0.6);
+        assert_eq!(spec.budget_after(&k, Some(&r)), base + 2 * x.step);
+        let r = at(base + 2 * x.step, base + 2 * x.step - batch, 0.7);
+        assert_eq!(spec.budget_after(&k, Some(&r)), x.pick_max);
+        let r = at(x.pick_max, x.pick_max - batch, 0.8);
+        assert_eq!(spec.budget_after(&k, Some(&r)), x.pick_max);
+        assert!(spec.is_final(&k, &r));
+        // A bad extension fails validation.
+        for bad in [
+            Extend { until: 0.0, ..x },
+            Extend { step: 0, ..x },
+            Extend {
+                pick_max: base - 1,
+                ..x
+            },
+        ] {
+            let mut s = spec.clone();
+            s.budget.extend = Some(bad);
+            assert!(s.validate().is_err(), "{bad:?}");
+        }
     }
 
     #[test]
