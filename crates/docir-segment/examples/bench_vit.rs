@@ -26,6 +26,12 @@
 //! and its logits alone beside it, to split the time). 5 warm-up steps, then `--steps` timed
 //! ones; p50 / p99 / max wall ms per step and the mean CPU ms of all threads per step (on a
 //! loaded machine wall time includes waiting for a core), and a JSON object as the last line.
+//!
+//! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles
+//! (`Segmenter::set_bf16_products`; only where the CPU has AMX-BF16): the forward table gets
+//! its ms per call, and `--both-views` a `vits14_bf16` segmenter and the share of pixels whose
+//! id equals the f32 segmenter's on the same frames (random weights: near-tied logits make
+//! this a lower bound for a trained model).
 
 use std::time::Instant;
 
@@ -42,6 +48,7 @@ struct Args {
     both_views: bool,
     steps: usize,
     frame: usize,
+    bf16: bool,
 }
 
 fn parse() -> Result<Args> {
@@ -53,6 +60,7 @@ fn parse() -> Result<Args> {
         both_views: false,
         steps: 400,
         frame: 64,
+        bf16: false,
     };
     let mut it = std::env::args().skip(1);
     let bad = |m: String| SegmentError::InvalidConfig(m);
@@ -69,6 +77,7 @@ fn parse() -> Result<Args> {
             }
             "--reference" => a.reference = true,
             "--both-views" => a.both_views = true,
+            "--bf16" => a.bf16 = true,
             "--steps" => a.steps = val()?.parse().map_err(|e| bad(format!("--steps: {e}")))?,
             "--frame" => a.frame = val()?.parse().map_err(|e| bad(format!("--frame: {e}")))?,
             _ => return Err(bad(format!("unknown argument {k}"))),
@@ -187,9 +196,37 @@ fn both_views(a: &Args) -> Result<()> {
     let mut rows = Vec::new();
     println!("| segmenter | input | views | p50 ms | p99 ms | max ms | CPU ms / step |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
-    for (name, cfg) in [("vits14", vits), ("small", small)] {
-        let base = Segmenter::random(cfg.clone(), 0, &dev)?;
-        let wrist = Segmenter::random(cfg.clone(), 1, &dev)?;
+    let amx = a.bf16 && Vit::bf16_available();
+    if a.bf16 && !amx {
+        eprintln!("--bf16: this CPU has no AMX-BF16 (or the OS refused the tile state): skipped");
+    }
+    let mut variants = vec![("vits14", vits.clone(), false)];
+    if amx {
+        variants.push(("vits14_bf16", vits, true));
+    }
+    variants.push(("small", small, false));
+    let mut agreement = None;
+    for (name, cfg, bf16) in variants {
+        let mut base = Segmenter::random(cfg.clone(), 0, &dev)?;
+        let mut wrist = Segmenter::random(cfg.clone(), 1, &dev)?;
+        if bf16 {
+            base.set_bf16_products(true);
+            wrist.set_bf16_products(true);
+            // The same random weights (seeds 0 and 1) in f32: how many ids move.
+            let f32_base = Segmenter::random(cfg.clone(), 0, &dev)?;
+            let f32_wrist = Segmenter::random(cfg.clone(), 1, &dev)?;
+            let (mut same, mut all) = (0usize, 0usize);
+            for (s32, s16, rgb) in [
+                (&f32_base, &base, &base_rgb),
+                (&f32_wrist, &wrist, &wrist_rgb),
+            ] {
+                let (x, y) = (s32.segment(rgb, f, f)?, s16.segment(rgb, f, f)?);
+                same += x.ids.iter().zip(&y.ids).filter(|(a, b)| a == b).count();
+                all += x.ids.len();
+            }
+            agreement = Some(same as f64 / all.max(1) as f64);
+        }
+        let (base, wrist) = (&base, &wrist);
         let per_view = || -> Result<()> {
             let (b, w) = std::thread::scope(|s| {
                 let h = s.spawn(|| wrist.segment(&wrist_rgb, f, f));
@@ -261,6 +298,7 @@ fn both_views(a: &Args) -> Result<()> {
             "frame": [f, f],
             "threads": threads,
             "steps": a.steps,
+            "bf16_id_agreement": agreement,
             "results": rows,
         })
     );
@@ -277,10 +315,18 @@ fn main() -> Result<()> {
     let params = weights::init_params(&weights::backbone_specs(&cfg), 0, &dev)?;
     let fused = Vit::new(&cfg, &params)?;
     let reference = Vit::new(&cfg, &params)?.with_fused_kernels(false);
+    let mut bf16 = Vit::new(&cfg, &params)?;
+    bf16.set_bf16_products(true);
+    let amx = a.bf16 && Vit::bf16_available();
+    if a.bf16 && !amx {
+        eprintln!("--bf16: this CPU has no AMX-BF16 (or the OS refused the tile state): skipped");
+    }
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
-    println!("| input | batch | candle ms (fused) | CPU ms (fused) | candle ms (candle ops) |");
-    println!("| --- | --- | --- | --- | --- |");
+    println!(
+        "| input | batch | candle ms (fused) | CPU ms (fused) | candle ms (candle ops) | candle ms (bf16 AMX) |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- |");
     for &s in &a.sizes {
         for b in [1usize, 2] {
             let x = Tensor::randn(0f32, 1f32, (b, 3, s, s), &dev)?.to_dtype(DType::F32)?;
@@ -290,14 +336,25 @@ fn main() -> Result<()> {
             } else {
                 None
             };
+            let ms_bf16 = if amx {
+                Some(time(&bf16, &x, a.secs, a.reps)?.0)
+            } else {
+                None
+            };
             let opt = |v: Option<f64>| v.map_or("-".to_string(), |r| format!("{r:.1}"));
-            println!("| {s}² | {b} | {ms:.1} | {} | {} |", opt(cpu), opt(ms_ref));
+            println!(
+                "| {s}² | {b} | {ms:.1} | {} | {} | {} |",
+                opt(cpu),
+                opt(ms_ref),
+                opt(ms_bf16)
+            );
             rows.push(serde_json::json!({
                 "size": s,
                 "batch": b,
                 "ms_per_call": (ms * 10.0).round() / 10.0,
                 "cpu_ms_per_call": cpu.map(|c| (c * 10.0).round() / 10.0),
                 "ms_per_call_candle_ops": ms_ref.map(|r| (r * 10.0).round() / 10.0),
+                "ms_per_call_bf16_amx": ms_bf16.map(|r| (r * 10.0).round() / 10.0),
             }));
         }
     }

@@ -322,12 +322,16 @@ pub(crate) enum Weight<'a> {
     Torch(&'a [f32]),
     /// `wᵀ[in × out]`.
     Transposed(&'a [f32]),
+    /// Rounded to bf16 and packed for AMX tiles ([`crate::amx`]); the product then runs in
+    /// bf16 with f32 sums.
+    Bf16(&'a crate::amx::PackedBf16),
 }
 
 impl Weight<'_> {
     fn len(&self) -> usize {
         match self {
             Weight::Torch(w) | Weight::Transposed(w) => w.len(),
+            Weight::Bf16(p) => p.k() * p.n(),
         }
     }
 }
@@ -345,6 +349,14 @@ fn linear(
     if let Some(b) = bias {
         fill_rows(dst, b);
     }
+    if let Weight::Bf16(p) = w {
+        if p.k() != inp {
+            return Err(extent_error("bf16 weight"));
+        }
+        let threads = candle_core::utils::get_num_threads();
+        return crate::amx::linear(dst, x, p, bias.is_some(), threads)
+            .map_err(candle_core::Error::Msg);
+    }
     let rhs = match w {
         Weight::Torch(data) => Mat {
             data,
@@ -356,6 +368,7 @@ fn linear(
             rs: out,
             cs: 1,
         },
+        Weight::Bf16(_) => return Err(extent_error("bf16 weight")),
     };
     matmul(
         dst,

@@ -147,6 +147,14 @@ impl Segmenter {
         self.cfg.classes.save_toml(dir.join("classes.toml"))
     }
 
+    /// Runs the backbone's products in bf16 on Intel AMX tiles where the CPU has them
+    /// ([`Vit::set_bf16_products`]); returns whether they will (false without AMX, when
+    /// nothing changes). Off by default.
+    pub fn set_bf16_products(&mut self, on: bool) -> bool {
+        self.vit.set_bf16_products(on);
+        on && Vit::bf16_available()
+    }
+
     /// The configuration.
     pub fn config(&self) -> &SegmenterConfig {
         &self.cfg

@@ -110,6 +110,9 @@ struct Block {
     /// [`fused`], made at the first fused forward: the tensors are constants there, as
     /// variables always take candle's ops. `None` if they could not be made.
     weights_t: OnceLock<Option<[Tensor; 4]>>,
+    /// The same four weights packed in bf16 for AMX ([`crate::amx`]), made at the first
+    /// forward that asks for bf16 products; `None` if they could not be made.
+    weights_bf16: OnceLock<Option<[crate::amx::PackedBf16; 4]>>,
 }
 
 impl Block {
@@ -128,6 +131,7 @@ impl Block {
             ls2: take(map, &format!("{p}.ls2.gamma"), &[d])?,
             heads: cfg.num_heads,
             weights_t: OnceLock::new(),
+            weights_bf16: OnceLock::new(),
         })
     }
 
@@ -148,9 +152,9 @@ impl Block {
         self.proj.forward(&y)
     }
 
-    fn forward(&self, x: &Tensor, fused: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, fused: bool, bf16: bool) -> Result<Tensor> {
         if fused {
-            if let Some(y) = self.forward_fused(x)? {
+            if let Some(y) = self.forward_fused(x, bf16)? {
                 return Ok(y);
             }
         }
@@ -165,7 +169,8 @@ impl Block {
 
     /// The whole block in [`fused::block_forward`] when the input and every parameter are
     /// contiguous f32 on the CPU and no gradient is needed; `None` otherwise.
-    fn forward_fused(&self, x: &Tensor) -> Result<Option<Tensor>> {
+    /// With `bf16` (and AMX [`crate::amx::available`]) the four products run in bf16.
+    fn forward_fused(&self, x: &Tensor, bf16: bool) -> Result<Option<Tensor>> {
         let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
             (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
         else {
@@ -221,6 +226,26 @@ impl Block {
                 fused::Weight::Torch(w)
             }
         };
+        let packed = if bf16 && crate::amx::available() {
+            self.weights_bf16
+                .get_or_init(|| {
+                    // PyTorch's `[out × in]`: element (input i, output j) at `j · in + i`.
+                    let pack = |l: &Lin| {
+                        let (out, inp) = l.w.dims2().ok()?;
+                        let w = l.w.flatten_all().ok()?.to_vec1::<f32>().ok()?;
+                        crate::amx::PackedBf16::pack(&w, inp, out, 1, inp)
+                    };
+                    Some([
+                        pack(&self.qkv)?,
+                        pack(&self.proj)?,
+                        pack(&self.fc1)?,
+                        pack(&self.fc2)?,
+                    ])
+                })
+                .as_ref()
+        } else {
+            None
+        };
         let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
         let Some(s) = fused::cpu_f32_slices(&guards) else {
             return Ok(None);
@@ -228,16 +253,16 @@ impl Block {
         let p = fused::BlockParams {
             norm1_w: s[1],
             norm1_b: s[2],
-            qkv_w: weight(s[3]),
+            qkv_w: packed.map_or(weight(s[3]), |p| fused::Weight::Bf16(&p[0])),
             qkv_b: s[4],
-            proj_w: weight(s[5]),
+            proj_w: packed.map_or(weight(s[5]), |p| fused::Weight::Bf16(&p[1])),
             proj_b: s[6],
             ls1: s[7],
             norm2_w: s[8],
             norm2_b: s[9],
-            fc1_w: weight(s[10]),
+            fc1_w: packed.map_or(weight(s[10]), |p| fused::Weight::Bf16(&p[2])),
             fc1_b: s[11],
-            fc2_w: weight(s[12]),
+            fc2_w: packed.map_or(weight(s[12]), |p| fused::Weight::Bf16(&p[3])),
             fc2_b: s[13],
             ls2: s[14],
             eps: self.norm1.eps,
@@ -277,6 +302,7 @@ pub struct Vit {
     norm: Norm,
     pos_cache: Mutex<Vec<((usize, usize), Tensor)>>,
     fused: bool,
+    bf16: bool,
 }
 
 impl Vit {
@@ -308,6 +334,7 @@ impl Vit {
             norm,
             pos_cache: Mutex::new(Vec::new()),
             fused: true,
+            bf16: false,
         })
     }
 
@@ -334,6 +361,20 @@ impl Vit {
     pub fn with_fused_kernels(mut self, on: bool) -> Self {
         self.fused = on;
         self
+    }
+
+    /// Whether the fused CPU path runs the blocks' four products (qkv, proj, fc1, fc2) in
+    /// bf16 on Intel AMX tiles (f32 sums) when the CPU has them. Off by default: inputs
+    /// rounded to bf16 move the outputs by about 1e-2 relative, so the reference tests stay
+    /// f32; a segmenter's ids are rarely affected (`bench_vit --bf16` measures the agreement).
+    /// Without AMX ([`Vit::bf16_available`]) this changes nothing.
+    pub fn set_bf16_products(&mut self, on: bool) {
+        self.bf16 = on;
+    }
+
+    /// Whether this CPU and OS run the bf16 products on AMX tiles.
+    pub fn bf16_available() -> bool {
+        crate::amx::available()
     }
 
     /// The configuration.
@@ -433,7 +474,7 @@ impl Vit {
         let mut x = tokens.clone();
         let mut taken = Vec::new();
         for i in from..to.min(self.blocks.len()) {
-            x = self.blocks[i].forward(&x, self.fused)?;
+            x = self.blocks[i].forward(&x, self.fused, self.bf16)?;
             if take.contains(&i) {
                 taken.push((i, x.clone()));
             }
@@ -702,6 +743,26 @@ mod fused_tests {
             let e = max_rel(a, b);
             assert!(e < 1e-5, "relative difference {e}");
         }
+    }
+
+    #[test]
+    fn bf16_products_stay_within_bf16_precision_of_f32() {
+        if !Vit::bf16_available() {
+            eprintln!("no AMX-BF16 here: the bf16 path is not exercised");
+            return;
+        }
+        let cfg = VitConfig::vit_small_14();
+        let map = randomised_params(&cfg);
+        let f32_vit = Vit::new(&cfg, &map).unwrap();
+        let mut bf16_vit = Vit::new(&cfg, &map).unwrap();
+        bf16_vit.set_bf16_products(true);
+        let x = randn(&[2, 3, 112, 112], 1.0, 9);
+        let layers = [cfg.depth - 1];
+        let a = f32_vit.features(&x, &layers).unwrap();
+        let b = bf16_vit.features(&x, &layers).unwrap();
+        let e = max_rel(&a[0], &b[0]);
+        // Twelve blocks of bf16-rounded inputs: percent-level, never more.
+        assert!(e > 0.0 && e < 0.05, "relative difference {e}");
     }
 
     #[test]

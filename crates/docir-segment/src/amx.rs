@@ -1,0 +1,407 @@
+//! Linear layers in bf16 on Intel AMX tiles (f32 accumulation), for inference only.
+//!
+//! Sapphire Rapids and later Xeons multiply 16×32 bf16 tiles by 32×16 bf16 tiles into 16×16
+//! f32 tiles (`tdpbf16ps`) at many times the AVX-512 f32 FMA rate. The ViT's four products
+//! per block (qkv, proj, fc1, fc2) take most of a forward; here they run on tiles:
+//! - the weight is packed once per layer ([`PackedBf16`]): rounded to bf16, padded to whole
+//!   tiles, in the pair-interleaved ("VNNI") layout the instruction reads its second operand in;
+//! - each call rounds the activations to bf16 into row blocks of 32, and computes 32×32 output
+//!   blocks with four accumulator tiles, two A and two B tiles per 32-deep step.
+//!
+//! Rounding the inputs to bf16 (8 bits of mantissa) changes the outputs by about 1e-2
+//! relative: an opt-in for segmentation, whose argmax rarely moves (tests and `bench_vit`
+//! measure the agreement), not for training or the reference tests.
+//!
+//! The tile instructions are issued with `asm!` (stable Rust has no AMX intrinsics); the CPU is
+//! checked with CPUID and Linux is asked for the tile state (`arch_prctl`) once, so
+//! [`available`] is false on other CPUs and systems and the callers keep the f32 products.
+// The tile loads and stores and the permission request are `asm!`: each block says what it
+// touches.
+#![allow(unsafe_code)]
+
+use rayon::prelude::*;
+
+/// Rows and 32-bit columns of every tile used here (the largest tile: 16 rows of 64 bytes).
+const TILE_ROWS: usize = 16;
+/// bf16 values in a tile row (64 bytes).
+const TILE_K: usize = 32;
+/// Output rows (and columns) of one kernel call: 2×2 accumulator tiles.
+const BLOCK: usize = 32;
+
+/// Whether the CPU has AMX-BF16 and the OS granted this process the tile state (checked
+/// once).
+pub(crate) fn available() -> bool {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        use std::sync::OnceLock;
+        static OK: OnceLock<bool> = OnceLock::new();
+        *OK.get_or_init(|| {
+            // CPUID leaf 7 (structured extended features) sub-leaf 0: EDX bit 22 AMX-BF16,
+            // bit 24 AMX-TILE.
+            let r = core::arch::x86_64::__cpuid_count(7, 0);
+            let cpu = r.edx & (1 << 22) != 0 && r.edx & (1 << 24) != 0;
+            cpu && request_tile_permission()
+        })
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    {
+        false
+    }
+}
+
+/// Asks Linux for the AMX tile data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`); a
+/// kernel without it refuses, and the tiles are then not used.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn request_tile_permission() -> bool {
+    const SYS_ARCH_PRCTL: usize = 158;
+    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
+    const XFEATURE_XTILEDATA: usize = 18;
+    let ret: isize;
+    // SAFETY: the `arch_prctl` system call with a request that only changes this process's
+    // permitted extended state; it reads and writes no memory of ours. `syscall` clobbers rcx
+    // and r11, declared.
+    unsafe {
+        core::arch::asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
+}
+
+/// A linear layer's weight `wᵀ[k × n]` rounded to bf16 and packed into B tiles: for each
+/// 16-column block and 32-deep step, 16 rows of 16 `(w[2r], w[2r+1])` pairs.
+#[derive(Debug, Clone)]
+pub(crate) struct PackedBf16 {
+    k: usize,
+    n: usize,
+    /// `k` rounded up to a multiple of 32.
+    kp: usize,
+    /// `n` rounded up to a multiple of 32 (two B tiles per block).
+    np: usize,
+    data: Vec<u16>,
+}
+
+/// Round-to-nearest-even f32 → bf16 (NaN stays NaN).
+#[inline(always)]
+fn bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    let round = 0x7FFF + ((b >> 16) & 1);
+    (b.wrapping_add(round) >> 16) as u16
+}
+
+impl PackedBf16 {
+    /// Packs `w` given as `w[i][j]` at `w[i · rs + j · cs]` for `i < k` (input), `j < n`
+    /// (output): PyTorch's `[out × in]` is `rs = 1, cs = in`; a transpose `[in × out]` is
+    /// `rs = out, cs = 1`. `None` if `w` is too short.
+    pub(crate) fn pack(w: &[f32], k: usize, n: usize, rs: usize, cs: usize) -> Option<Self> {
+        if k == 0 || n == 0 || w.len() <= (k - 1) * rs + (n - 1) * cs {
+            return None;
+        }
+        let kp = k.div_ceil(TILE_K) * TILE_K;
+        let np = n.div_ceil(BLOCK) * BLOCK;
+        let tile = TILE_ROWS * TILE_K;
+        let mut data = vec![0u16; kp * np];
+        for nb in 0..np / TILE_ROWS {
+            for kb in 0..kp / TILE_K {
+                let t = &mut data[(nb * (kp / TILE_K) + kb) * tile..][..tile];
+                for r in 0..TILE_ROWS {
+                    for j in 0..TILE_ROWS {
+                        for h in 0..2 {
+                            let (i, col) = (kb * TILE_K + 2 * r + h, nb * TILE_ROWS + j);
+                            if i < k && col < n {
+                                t[r * TILE_K + 2 * j + h] = bf16(w[i * rs + col * cs]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Some(Self { k, n, kp, np, data })
+    }
+
+    /// Input width.
+    pub(crate) fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Output width.
+    pub(crate) fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The B tile of 16-column block `nb` at 32-deep step `kb`.
+    fn tile(&self, nb: usize, kb: usize) -> &[u16] {
+        let tile = TILE_ROWS * TILE_K;
+        &self.data[(nb * (self.kp / TILE_K) + kb) * tile..][..tile]
+    }
+}
+
+/// The 64-byte tile configuration: palette 1, tiles 0–7 all 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig([u8; 64]);
+
+impl TileConfig {
+    fn new() -> Self {
+        let mut c = [0u8; 64];
+        c[0] = 1;
+        for t in 0..8 {
+            c[16 + 2 * t..18 + 2 * t].copy_from_slice(&64u16.to_le_bytes());
+            c[48 + t] = TILE_ROWS as u8;
+        }
+        Self(c)
+    }
+}
+
+/// `c[32 × 32] = a[32 × kp] · B` for one 32-column block (`b0`, `b1` the two 16-column halves'
+/// tiles in `kb` order), `a` bf16 rows of `kp` values, `c` f32 rows of 32.
+///
+/// # Safety
+/// [`available`] is true and the tile configuration of [`TileConfig::new`] is loaded on
+/// this thread; `a` holds `32 · kp` values, `b0` and `b1` `kp / 32` tiles each (by
+/// [`PackedBf16::tile`]), `c` 32 · 32 values.
+#[cfg(target_arch = "x86_64")]
+unsafe fn block_32x32(a: &[u16], kp: usize, w: &PackedBf16, nb: usize, c: &mut [f32]) {
+    debug_assert!(a.len() >= BLOCK * kp && c.len() >= BLOCK * BLOCK);
+    let a_stride = kp * 2;
+    let c_stride = BLOCK * 4;
+    // SAFETY: every tile load reads 16 rows of 64 bytes at the given stride:
+    // from `a`, rows 0–15 or 16–31 at column `kb · 32` (inside `a`: 32 rows of `kp` ≥
+    // (kb + 1) · 32 values); from a packed tile (512 values, rows of 64 bytes); the stores
+    // write 16 rows of 64 bytes into `c` (32 rows of 32 f32: the 16-column halves at 0 and
+    // 64 bytes, rows 0–15 and 16–31). The tiles were configured by the caller.
+    unsafe {
+        core::arch::asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack)
+        );
+        for kb in 0..kp / TILE_K {
+            let a0 = a.as_ptr().add(kb * TILE_K);
+            let a1 = a.as_ptr().add(TILE_ROWS * kp + kb * TILE_K);
+            let b0 = w.tile(2 * nb, kb).as_ptr();
+            let b1 = w.tile(2 * nb + 1, kb).as_ptr();
+            core::arch::asm!(
+                "tileloadd tmm4, [{a0} + {sa}*1]",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
+                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a0,
+                a1 = in(reg) a1,
+                b0 = in(reg) b0,
+                b1 = in(reg) b1,
+                sa = in(reg) a_stride,
+                sb = in(reg) 64usize,
+                options(nostack, readonly)
+            );
+        }
+        let c0 = c.as_mut_ptr();
+        core::arch::asm!(
+            "tilestored [{c00} + {sc}*1], tmm0",
+            "tilestored [{c01} + {sc}*1], tmm1",
+            "tilestored [{c10} + {sc}*1], tmm2",
+            "tilestored [{c11} + {sc}*1], tmm3",
+            c00 = in(reg) c0,
+            c01 = in(reg) c0.add(TILE_ROWS),
+            c10 = in(reg) c0.add(TILE_ROWS * BLOCK),
+            c11 = in(reg) c0.add(TILE_ROWS * BLOCK + TILE_ROWS),
+            sc = in(reg) c_stride,
+            options(nostack)
+        );
+    }
+}
+
+/// `dst[rows × n] (+)= x[rows × k] · W` (adding onto `dst` when `acc`, else overwriting), in
+/// bf16 on AMX tiles, row blocks of 32 spread over `threads` rayon tasks.
+///
+/// # Errors
+/// A message naming the mismatch when the extents disagree, or when AMX is not
+/// [`available`] (the callers check first).
+pub(crate) fn linear(
+    dst: &mut [f32],
+    x: &[f32],
+    w: &PackedBf16,
+    acc: bool,
+    threads: usize,
+) -> Result<(), String> {
+    if !available() {
+        return Err("AMX bf16 is not available on this CPU".into());
+    }
+    let (k, n) = (w.k, w.n);
+    let rows = x.len() / k;
+    if x.len() != rows * k || dst.len() != rows * n {
+        return Err(format!(
+            "AMX linear: input {} and output {} for a {k}×{n} weight",
+            x.len(),
+            dst.len()
+        ));
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        let kp = w.kp;
+        let blocks = rows.div_ceil(BLOCK);
+        let per_task = blocks.div_ceil(threads.max(1)).max(1);
+        let task = |(task, out): (usize, &mut [f32])| {
+            let cfg = TileConfig::new();
+            // SAFETY: loads a valid palette-1 configuration (`TileConfig::new`) from a
+            // 64-byte aligned buffer; AMX is available (checked above).
+            unsafe {
+                core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
+            };
+            let mut a = vec![0u16; BLOCK * kp];
+            let mut c = vec![0f32; BLOCK * BLOCK];
+            let row0 = task * per_task * BLOCK;
+            let task_rows = out.len() / n;
+            for rb in (0..task_rows).step_by(BLOCK) {
+                let nr = BLOCK.min(task_rows - rb);
+                for (r, ar) in a.chunks_exact_mut(kp).enumerate() {
+                    if r < nr {
+                        let src = &x[(row0 + rb + r) * k..][..k];
+                        for (d, s) in ar.iter_mut().zip(src) {
+                            *d = bf16(*s);
+                        }
+                    } else {
+                        ar[..k].fill(0);
+                    }
+                }
+                for nb in 0..w.np / BLOCK {
+                    // SAFETY: the configuration above is loaded on this thread; `a` holds
+                    // 32 rows of `kp`, `c` 32 × 32, `nb` < np / 32 (so both tiles exist).
+                    unsafe { block_32x32(&a, kp, w, nb, &mut c) };
+                    let nc = BLOCK.min(n - nb * BLOCK);
+                    for r in 0..nr {
+                        let d = &mut out[(rb + r) * n + nb * BLOCK..][..nc];
+                        let s = &c[r * BLOCK..][..nc];
+                        if acc {
+                            for (d, s) in d.iter_mut().zip(s) {
+                                *d += *s;
+                            }
+                        } else {
+                            d.copy_from_slice(s);
+                        }
+                    }
+                }
+            }
+            // SAFETY: releases this thread's tile state (no operands).
+            unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
+        };
+        let chunk = per_task * BLOCK * n;
+        if threads <= 1 {
+            dst.chunks_mut(chunk).enumerate().for_each(task);
+        } else {
+            dst.par_chunks_mut(chunk).enumerate().for_each(task);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], w: &[f32], k: usize, n: usize) -> Vec<f32> {
+        let rows = x.len() / k;
+        let mut y = vec![0f32; rows * n];
+        for r in 0..rows {
+            for j in 0..n {
+                let mut s = 0f64;
+                for i in 0..k {
+                    s += f64::from(x[r * k + i]) * f64::from(w[j * k + i]);
+                }
+                y[r * n + j] = s as f32;
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_even() {
+        assert_eq!(bf16(1.0), 0x3F80);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties to even (1).
+        assert_eq!(bf16(f32::from_bits(0x3F80_8000)), 0x3F80);
+        assert_eq!(bf16(f32::from_bits(0x3F81_8000)), 0x3F82);
+        assert_eq!(bf16(f32::from_bits(0x3F80_8001)), 0x3F81);
+        assert!(f32::from_bits(u32::from(bf16(f32::NAN)) << 16).is_nan());
+    }
+
+    #[test]
+    fn amx_linear_matches_f64_products_to_bf16_precision() {
+        if !available() {
+            eprintln!("no AMX-BF16 here: the tile path is not exercised");
+            return;
+        }
+        // Odd sizes: rows, k and n not multiples of the tiles; PyTorch layout.
+        for (rows, k, n, threads) in [(65, 384, 1152, 1), (130, 384, 384, 2), (7, 40, 19, 3)] {
+            let x: Vec<f32> = (0..rows * k)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0)
+                .collect();
+            let w: Vec<f32> = (0..n * k)
+                .map(|i| ((i * 53 % 97) as f32 - 48.0) / 200.0)
+                .collect();
+            let p = PackedBf16::pack(&w, k, n, 1, k).unwrap();
+            let want = reference(&x, &w, k, n);
+            let mut got = vec![1f32; rows * n];
+            linear(&mut got, &x, &p, false, threads).unwrap();
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+            assert!(
+                err <= 2e-2 * scale,
+                "{rows}x{k}x{n}: error {err} of {scale}"
+            );
+            // Accumulating adds onto what is there.
+            let mut twice = got.clone();
+            linear(&mut twice, &x, &p, true, threads).unwrap();
+            for (t, g) in twice.iter().zip(&got) {
+                assert!((t - 2.0 * g).abs() <= 1e-5 * g.abs().max(1.0));
+            }
+        }
+    }
+
+    #[test]
+    fn exact_bf16_values_give_exact_products() {
+        if !available() {
+            return;
+        }
+        // Small integers are exact in bf16 and their sums in f32.
+        let (rows, k, n) = (33, 64, 33);
+        let x: Vec<f32> = (0..rows * k).map(|i| (i % 7) as f32 - 3.0).collect();
+        let wt: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 - 2.0).collect();
+        // Transposed layout `[k × n]`.
+        let p = PackedBf16::pack(&wt, k, n, n, 1).unwrap();
+        let mut got = vec![0f32; rows * n];
+        linear(&mut got, &x, &p, false, 1).unwrap();
+        for r in 0..rows {
+            for j in 0..n {
+                let want: f32 = (0..k).map(|i| x[r * k + i] * wt[i * n + j]).sum();
+                assert_eq!(got[r * n + j], want, "({r}, {j})");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_extents_are_errors() {
+        let p = PackedBf16::pack(&[0.0; 6], 2, 3, 1, 2).unwrap();
+        assert!(PackedBf16::pack(&[0.0; 5], 2, 3, 1, 2).is_none());
+        if available() {
+            let mut dst = vec![0f32; 4];
+            assert!(linear(&mut dst, &[0.0; 4], &p, false, 1).is_err());
+        }
+    }
+}
