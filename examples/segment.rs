@@ -33,7 +33,7 @@ struct Args {
     cmd: Cmd,
 }
 
-#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
 enum Preset {
     /// Patch 8, depth 4, width 128 (the 20 Hz deployment configuration).
     Small,
@@ -149,6 +149,24 @@ enum Cmd {
         /// Frame side in pixels.
         #[arg(long, default_value_t = 64)]
         size: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Write a segmenter with fresh (untrained) weights: the model and classes a real
+    /// fine-tune would start from, e.g. to measure a ViT-S/14 deploy loop's latency
+    /// (`sim_to_real --segmenter OUT`) before any training. With --like, one checkpoint per
+    /// sub-folder of it (base/, wrist/) with its classes.
+    Init {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "vits14")]
+        config: Preset,
+        /// Input side in pixels (a multiple of the patch size).
+        #[arg(long, default_value_t = 112)]
+        size: usize,
+        /// A checkpoint (or per-view folder) whose class list to use.
+        #[arg(long)]
+        like: PathBuf,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -316,6 +334,36 @@ fn main() -> Result<()> {
                 out.display()
             );
             println!("{}", outcome.best.to_json());
+        }
+        Cmd::Init {
+            out,
+            config,
+            size,
+            like,
+            seed,
+        } => {
+            let views: Vec<(PathBuf, PathBuf)> =
+                if like.join("base").is_dir() && like.join("wrist").is_dir() {
+                    ["base", "wrist"]
+                        .iter()
+                        .map(|v| (like.join(v), out.join(v)))
+                        .collect()
+                } else {
+                    vec![(like.clone(), out.clone())]
+                };
+            for (i, (src, dst)) in views.iter().enumerate() {
+                let classes = Segmenter::load(src, &dev)
+                    .with_context(|| format!("reading the classes of {}", src.display()))?
+                    .classes()
+                    .clone();
+                let cfg = config_for(config, classes, size, size)?;
+                let seg = Segmenter::random(cfg, seed + i as u64, &dev)?;
+                seg.save(dst)?;
+                eprintln!(
+                    "untrained {config:?} segmenter at {size}² in {}",
+                    dst.display()
+                );
+            }
         }
         Cmd::Eval {
             checkpoint,

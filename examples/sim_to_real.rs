@@ -88,6 +88,10 @@ struct Args {
     /// Segment the two views one after the other instead of on two threads.
     #[arg(long)]
     serial_segmentation: bool,
+    /// Run the segmenters' ViT products in bf16 on Intel AMX tiles (CPUs that have them;
+    /// a warning and f32 elsewhere): for ViT-S/14 segmenters, ~2× faster.
+    #[arg(long)]
+    bf16_segmenter: bool,
     /// candle device.
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -235,6 +239,11 @@ fn load_segmenter(args: &Args, device: &candle_core::Device) -> Result<LearnedMa
     let mut masks = LearnedMasks::load(&args.segmenter, device)
         .with_context(|| format!("loading the segmenter in {}", args.segmenter.display()))?;
     masks.set_parallel(!args.serial_segmentation);
+    if args.bf16_segmenter && !masks.set_bf16_products(true) {
+        eprintln!(
+            "warning: --bf16-segmenter: this CPU has no AMX-BF16 tiles; the segmenter stays f32"
+        );
+    }
     Ok(masks)
 }
 

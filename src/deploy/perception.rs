@@ -98,6 +98,16 @@ impl LearnedMasks {
         self.parallel = parallel;
     }
 
+    /// Runs the segmenters' ViT products in bf16 on Intel AMX tiles where the CPU has them
+    /// ([`Segmenter::set_bf16_products`]); returns whether they will. Off by default.
+    pub fn set_bf16_products(&mut self, on: bool) -> bool {
+        let active = self.base.set_bf16_products(on);
+        if let Some(w) = &mut self.wrist {
+            w.set_bf16_products(on);
+        }
+        active
+    }
+
     /// The base view's segmenter (its class list names targets).
     pub fn segmenter(&self) -> &Segmenter {
         &self.base

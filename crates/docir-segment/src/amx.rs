@@ -161,23 +161,25 @@ impl TileConfig {
     }
 }
 
-/// `c[32 × 32] = a[32 × kp] · B` for one 32-column block (`b0`, `b1` the two 16-column halves'
-/// tiles in `kb` order), `a` bf16 rows of `kp` values, `c` f32 rows of 32.
+/// `c[32 × 32] = a · B` for one 32-column block `nb` of `w`: row `r` of `a` is the `kp`
+/// bf16 values from `a[r · a_rs]` on (rows may overlap), `c` f32 rows of 32.
 ///
 /// # Safety
 /// [`available`] is true and the tile configuration of [`TileConfig::new`] is loaded on
-/// this thread; `a` holds `32 · kp` values, `b0` and `b1` `kp / 32` tiles each (by
-/// [`PackedBf16::tile`]), `c` 32 · 32 values.
+/// this thread; `a.len() ≥ 31 · a_rs + kp` where `kp` is `w`'s padded depth, `nb < np / 32`,
+/// `c.len() ≥ 32 · 32`.
 #[cfg(target_arch = "x86_64")]
-unsafe fn block_32x32(a: &[u16], kp: usize, w: &PackedBf16, nb: usize, c: &mut [f32]) {
-    debug_assert!(a.len() >= BLOCK * kp && c.len() >= BLOCK * BLOCK);
-    let a_stride = kp * 2;
+unsafe fn block_32x32(a: &[u16], a_rs: usize, w: &PackedBf16, nb: usize, c: &mut [f32]) {
+    let kp = w.kp;
+    debug_assert!(a.len() >= (BLOCK - 1) * a_rs + kp && c.len() >= BLOCK * BLOCK);
+    let a_stride = a_rs * 2;
     let c_stride = BLOCK * 4;
-    // SAFETY: every tile load reads 16 rows of 64 bytes at the given stride:
-    // from `a`, rows 0–15 or 16–31 at column `kb · 32` (inside `a`: 32 rows of `kp` ≥
-    // (kb + 1) · 32 values); from a packed tile (512 values, rows of 64 bytes); the stores
-    // write 16 rows of 64 bytes into `c` (32 rows of 32 f32: the 16-column halves at 0 and
-    // 64 bytes, rows 0–15 and 16–31). The tiles were configured by the caller.
+    // SAFETY: every tile load reads 16 rows of 64 bytes at its stride: from `a`, rows 0–15
+    // or 16–31 from column `kb · 32` (the last byte read is below `31 · a_rs + kp` values,
+    // inside `a` by the contract); from a packed tile of `w` (512 values, rows of 64 bytes,
+    // `2·nb + 1 < np / 16`); the stores write 16 rows of 64 bytes into `c` (32 rows of 32 f32:
+    // the 16-column halves at 0 and 64 bytes, rows 0–15 and 16–31). The caller configured the
+    // tiles.
     unsafe {
         core::arch::asm!(
             "tilezero tmm0",
@@ -188,7 +190,7 @@ unsafe fn block_32x32(a: &[u16], kp: usize, w: &PackedBf16, nb: usize, c: &mut [
         );
         for kb in 0..kp / TILE_K {
             let a0 = a.as_ptr().add(kb * TILE_K);
-            let a1 = a.as_ptr().add(TILE_ROWS * kp + kb * TILE_K);
+            let a1 = a.as_ptr().add(TILE_ROWS * a_rs + kb * TILE_K);
             let b0 = w.tile(2 * nb, kb).as_ptr();
             let b1 = w.tile(2 * nb + 1, kb).as_ptr();
             core::arch::asm!(
@@ -225,15 +227,31 @@ unsafe fn block_32x32(a: &[u16], kp: usize, w: &PackedBf16, nb: usize, c: &mut [
     }
 }
 
-/// `dst[rows × n] (+)= x[rows × k] · W` (adding onto `dst` when `acc`, else overwriting), in
-/// bf16 on AMX tiles, row blocks of 32 spread over `threads` rayon tasks.
+/// Rounds `src` to bf16 into `dst` (the shorter length).
+pub(crate) fn to_bf16(dst: &mut [u16], src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d = bf16(*s);
+    }
+}
+
+/// How long an `a` operand of `rows` rows `a_rs` apart must be for [`matmul`]: the last
+/// 32-row block is read whole (rows past `rows` are computed and dropped).
+pub(crate) fn operand_len(rows: usize, a_rs: usize, w: &PackedBf16) -> usize {
+    (rows.div_ceil(BLOCK).max(1) * BLOCK - 1) * a_rs + w.kp
+}
+
+/// `dst[rows × n] (+)= A · W` (adding onto `dst` when `acc`, else overwriting), row `r` of
+/// `A` being the padded-depth (`k` rounded up to 32) bf16 values from `a[r · a_rs]` on (rows may overlap: the
+/// decoder's convolution taps); values past `w`'s depth `k` meet zero weights. Row blocks of
+/// 32 are spread over `threads` rayon tasks.
 ///
 /// # Errors
 /// A message naming the mismatch when the extents disagree, or when AMX is not
 /// [`available`] (the callers check first).
-pub(crate) fn linear(
+pub(crate) fn matmul(
     dst: &mut [f32],
-    x: &[f32],
+    a: &[u16],
+    a_rs: usize,
     w: &PackedBf16,
     acc: bool,
     threads: usize,
@@ -241,18 +259,19 @@ pub(crate) fn linear(
     if !available() {
         return Err("AMX bf16 is not available on this CPU".into());
     }
-    let (k, n) = (w.k, w.n);
-    let rows = x.len() / k;
-    if x.len() != rows * k || dst.len() != rows * n {
+    let n = w.n;
+    let rows = dst.len() / n;
+    if dst.len() != rows * n || (rows > 0 && a.len() < operand_len(rows, a_rs, w)) {
         return Err(format!(
-            "AMX linear: input {} and output {} for a {k}×{n} weight",
-            x.len(),
-            dst.len()
+            "AMX product: operand of {} values for {rows} rows {a_rs} apart, output {} for a \
+             {}×{n} weight",
+            a.len(),
+            dst.len(),
+            w.k
         ));
     }
     #[cfg(target_arch = "x86_64")]
     {
-        let kp = w.kp;
         let blocks = rows.div_ceil(BLOCK);
         let per_task = blocks.div_ceil(threads.max(1)).max(1);
         let task = |(task, out): (usize, &mut [f32])| {
@@ -262,26 +281,18 @@ pub(crate) fn linear(
             unsafe {
                 core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
             };
-            let mut a = vec![0u16; BLOCK * kp];
             let mut c = vec![0f32; BLOCK * BLOCK];
             let row0 = task * per_task * BLOCK;
             let task_rows = out.len() / n;
             for rb in (0..task_rows).step_by(BLOCK) {
                 let nr = BLOCK.min(task_rows - rb);
-                for (r, ar) in a.chunks_exact_mut(kp).enumerate() {
-                    if r < nr {
-                        let src = &x[(row0 + rb + r) * k..][..k];
-                        for (d, s) in ar.iter_mut().zip(src) {
-                            *d = bf16(*s);
-                        }
-                    } else {
-                        ar[..k].fill(0);
-                    }
-                }
+                let ab = &a[(row0 + rb) * a_rs..];
                 for nb in 0..w.np / BLOCK {
-                    // SAFETY: the configuration above is loaded on this thread; `a` holds
-                    // 32 rows of `kp`, `c` 32 × 32, `nb` < np / 32 (so both tiles exist).
-                    unsafe { block_32x32(&a, kp, w, nb, &mut c) };
+                    // SAFETY: the configuration above is loaded on this thread; `ab` holds
+                    // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
+                    // this block starts at a multiple of 32 rows below `rows`); `nb < np / 32`;
+                    // `c` is 32 × 32.
+                    unsafe { block_32x32(ab, a_rs, w, nb, &mut c) };
                     let nc = BLOCK.min(n - nb * BLOCK);
                     for r in 0..nr {
                         let d = &mut out[(rb + r) * n + nb * BLOCK..][..nc];
@@ -307,6 +318,34 @@ pub(crate) fn linear(
         }
     }
     Ok(())
+}
+
+/// `dst[rows × n] (+)= x[rows × k] · W` with `x` in f32 (rounded to bf16 here), as
+/// [`matmul`].
+///
+/// # Errors
+/// As [`matmul`].
+pub(crate) fn linear(
+    dst: &mut [f32],
+    x: &[f32],
+    w: &PackedBf16,
+    acc: bool,
+    threads: usize,
+) -> Result<(), String> {
+    let k = w.k;
+    let rows = x.len() / k;
+    if x.len() != rows * k {
+        return Err(format!(
+            "AMX linear: input of {} values for depth {k}",
+            x.len()
+        ));
+    }
+    let kp = w.kp;
+    let mut a = vec![0u16; operand_len(rows, kp, w)];
+    for (ar, xr) in a.chunks_mut(kp).zip(x.chunks_exact(k)) {
+        to_bf16(ar, xr);
+    }
+    matmul(dst, &a, kp, w, acc, threads)
 }
 
 #[cfg(test)]

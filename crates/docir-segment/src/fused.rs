@@ -644,6 +644,86 @@ pub(crate) fn conv3x3(
     Ok(())
 }
 
+/// A 3×3 convolution's weight `[out × cin × 3 × 3]` as three bf16 AMX operands, one per kernel
+/// row `ky`, each `(3·cin) × out` in the `(kx, in)` order of [`conv3x3`]'s padded rows.
+pub(crate) fn pack_conv3x3(
+    weight: &[f32],
+    cin: usize,
+    out: usize,
+) -> Option<[crate::amx::PackedBf16; 3]> {
+    if weight.len() != out * cin * 9 {
+        return None;
+    }
+    let pack = |ky: usize| {
+        let mut wk = vec![0f32; 3 * cin * out];
+        for o in 0..out {
+            for ci in 0..cin {
+                for kx in 0..3 {
+                    wk[(kx * cin + ci) * out + o] = weight[(o * cin + ci) * 9 + ky * 3 + kx];
+                }
+            }
+        }
+        crate::amx::PackedBf16::pack(&wk, 3 * cin, out, out, 1)
+    };
+    Some([pack(0)?, pack(1)?, pack(2)?])
+}
+
+/// [`conv3x3`] with its three products in bf16 on AMX tiles (`w` from [`pack_conv3x3`]):
+/// the padded copy is made in bf16, and each kernel row's product reads its overlapping rows
+/// in place (values past a row's `3·cin` meet zero weights).
+pub(crate) fn conv3x3_bf16(
+    dst: &mut [f32],
+    parts: &[(&[f32], usize)],
+    w: &[crate::amx::PackedBf16; 3],
+    bias: &[f32],
+    (b, h, wd): (usize, usize, usize),
+    relu: bool,
+) -> candle_core::Result<()> {
+    let cin: usize = parts.iter().map(|p| p.1).sum();
+    let out = bias.len();
+    let pixels = b * h * wd;
+    if parts.iter().any(|(d, c)| d.len() != pixels * c) || dst.len() != pixels * out {
+        return Err(extent_error("convolution"));
+    }
+    if pixels == 0 || out == 0 || cin == 0 {
+        return Ok(());
+    }
+    let (ph, pw) = (h + 2, wd + 2);
+    let m = b * ph * pw;
+    let mut padded = vec![0u16; 2 * pw * cin + crate::amx::operand_len(m, cin, &w[0])];
+    let mut c0 = 0;
+    for &(data, c) in parts {
+        for (i, px) in data.chunks_exact(c).enumerate() {
+            let (bi, y, x) = (i / (h * wd), i / wd % h, i % wd);
+            let q = ((bi * ph + y + 1) * pw + x + 1) * cin + c0;
+            crate::amx::to_bf16(&mut padded[q..q + c], px);
+        }
+        c0 += c;
+    }
+    let mut acc = vec![0f32; m * out];
+    fill_rows(&mut acc, bias);
+    let threads = candle_core::utils::get_num_threads();
+    for (ky, wk) in w.iter().enumerate() {
+        let a = padded
+            .get(ky * pw * cin..)
+            .ok_or_else(|| extent_error("convolution input"))?;
+        crate::amx::matmul(&mut acc, a, cin, wk, true, threads).map_err(candle_core::Error::Msg)?;
+    }
+    for (i, d) in dst.chunks_exact_mut(out).enumerate() {
+        let (bi, y, x) = (i / (h * wd), i / wd % h, i % wd);
+        let q = ((bi * ph + y) * pw + x) * out;
+        let src = &acc[q..q + out];
+        if relu {
+            for (d, s) in d.iter_mut().zip(src) {
+                *d = s.max(0.0);
+            }
+        } else {
+            d.copy_from_slice(src);
+        }
+    }
+    Ok(())
+}
+
 // ---------------------------------------------------------------------------------------------
 // The GELU as a candle op (CPU f32; the caller falls back to candle's own op elsewhere).
 

@@ -95,6 +95,10 @@ pub(crate) struct Decoder {
     cls_b: Tensor,
     /// Whether inference on the CPU runs the convolutions through [`fused::conv3x3`].
     fused: bool,
+    /// Whether those run in bf16 on AMX tiles ([`fused::conv3x3_bf16`]) where available.
+    bf16: bool,
+    /// stem1, stem2 and fuse packed for the bf16 path, made at its first use.
+    packed: std::sync::OnceLock<Option<[[crate::amx::PackedBf16; 3]; 3]>>,
 }
 
 impl Decoder {
@@ -116,7 +120,14 @@ impl Decoder {
             cls_w: take(map, "decoder.classifier.weight", &[k, d.fuse_channels])?,
             cls_b: take(map, "decoder.classifier.bias", &[k])?,
             fused: true,
+            bf16: false,
+            packed: std::sync::OnceLock::new(),
         })
+    }
+
+    /// Runs the convolutions in bf16 on AMX tiles where the CPU has them (inference only).
+    pub(crate) fn set_bf16_products(&mut self, on: bool) {
+        self.bf16 = on;
     }
 
     /// The same decoder on candle's ops only (`false`) or with the fused CPU convolutions
@@ -156,6 +167,36 @@ impl Decoder {
             return Ok(None);
         };
         let px = b * h * w;
+        if self.bf16 && crate::amx::available() {
+            let packed = self
+                .packed
+                .get_or_init(|| {
+                    Some([
+                        fused::pack_conv3x3(s[2], 3, stem)?,
+                        fused::pack_conv3x3(s[4], stem, stem)?,
+                        fused::pack_conv3x3(s[6], feat + stem, out)?,
+                    ])
+                })
+                .as_ref();
+            if let Some([p1, p2, p3]) = packed {
+                let mut s1 = vec![0f32; px * stem];
+                fused::conv3x3_bf16(&mut s1, &[(s[1], 3)], p1, s[3], (b, h, w), true)?;
+                let mut s2 = vec![0f32; px * stem];
+                fused::conv3x3_bf16(&mut s2, &[(&s1, stem)], p2, s[5], (b, h, w), true)?;
+                drop(s1);
+                let mut x = vec![0f32; px * out];
+                fused::conv3x3_bf16(
+                    &mut x,
+                    &[(s[0], feat), (&s2, stem)],
+                    p3,
+                    s[7],
+                    (b, h, w),
+                    true,
+                )?;
+                drop(guards);
+                return Ok(Some(Tensor::from_vec(x, (b, h, w, out), up_f.device())?));
+            }
+        }
         let mut s1 = vec![0f32; px * stem];
         fused::conv3x3(&mut s1, &[(s[1], 3)], s[2], s[3], (b, h, w), true)?;
         let mut s2 = vec![0f32; px * stem];
@@ -293,6 +334,25 @@ mod tests {
             false
         )
         .is_err());
+        // The bf16 AMX path: the same convolution to bf16 precision.
+        if crate::amx::available() {
+            let wv = wt.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let packed = fused::pack_conv3x3(&wv, c1 + c2, out).unwrap();
+            let mut got = vec![0f32; n * h * w * out];
+            fused::conv3x3_bf16(
+                &mut got,
+                &[(&av, c1), (&bv, c2)],
+                &packed,
+                &bias.to_vec1::<f32>().unwrap(),
+                (n, h, w),
+                true,
+            )
+            .unwrap();
+            let got = Tensor::from_vec(got, (n, h, w, out), &dev).unwrap();
+            let diff = crate::tests::max_abs_diff(&got, &want);
+            let scale = crate::tests::max_abs_diff(&want, &want.zeros_like().unwrap());
+            assert!(diff > 0.0 && diff < 2e-2 * scale, "{diff} of {scale}");
+        }
     }
 
     #[test]

@@ -152,6 +152,7 @@ impl Segmenter {
     /// nothing changes). Off by default.
     pub fn set_bf16_products(&mut self, on: bool) -> bool {
         self.vit.set_bf16_products(on);
+        self.decoder.set_bf16_products(on);
         on && Vit::bf16_available()
     }
 

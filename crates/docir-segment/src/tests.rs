@@ -451,3 +451,29 @@ fn presets_are_valid_and_have_the_published_shape() {
     bad.feature_layers = vec![5];
     assert!(bad.validate().unwrap_err().to_string().contains("layer 5"));
 }
+
+#[test]
+fn bf16_segmenter_logits_stay_within_bf16_precision() {
+    let dev = Device::Cpu;
+    let cfg = tiny_config();
+    let f32_seg = Segmenter::random(cfg.clone(), 5, &dev).unwrap();
+    let mut bf16_seg = Segmenter::random(cfg.clone(), 5, &dev).unwrap();
+    let active = bf16_seg.set_bf16_products(true);
+    assert_eq!(active, crate::amx::available());
+    let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &dev).unwrap();
+    let a = f32_seg.logits(&x).unwrap();
+    let b = bf16_seg.logits(&x).unwrap();
+    let diff = max_abs_diff(&a, &b);
+    let scale = max_abs_diff(&a, &a.zeros_like().unwrap());
+    if active {
+        assert!(diff > 0.0 && diff < 5e-2 * scale, "{diff} of {scale}");
+    } else {
+        assert_eq!(diff, 0.0);
+    }
+    // Off again: f32, bit for bit.
+    bf16_seg.set_bf16_products(false);
+    assert_eq!(
+        max_abs_diff(&f32_seg.logits(&x).unwrap(), &bf16_seg.logits(&x).unwrap()),
+        0.0
+    );
+}
