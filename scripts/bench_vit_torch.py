@@ -93,20 +93,28 @@ def main():
     p.add_argument("--secs", type=float, default=1.5)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--sizes", type=int, nargs="+", default=[224, 112])
+    p.add_argument("--bf16", action="store_true",
+                   help="also time under torch.autocast('cpu', torch.bfloat16): oneDNN's bf16 "
+                        "products (AMX where the CPU has it), as candle's --bf16")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     m = ViT().eval()
     rows = []
-    print("| input | batch | torch ms |")
-    print("| --- | --- | --- |")
+    print("| input | batch | torch ms | torch ms (bf16 autocast) |")
+    print("| --- | --- | --- | --- |")
     with torch.inference_mode():
         for s in a.sizes:
             for b in (1, 2):
                 x = torch.randn(b, 3, s, s)
                 ms = time_shape(m, x, a.secs, a.reps)
-                print(f"| {s}² | {b} | {ms:.1f} |", flush=True)
-                rows.append({"size": s, "batch": b, "ms_per_call": round(ms, 1)})
+                row = {"size": s, "batch": b, "ms_per_call": round(ms, 1)}
+                if a.bf16:
+                    with torch.autocast("cpu", dtype=torch.bfloat16):
+                        row["ms_per_call_bf16"] = round(time_shape(m, x, a.secs, a.reps), 1)
+                print(f"| {s}² | {b} | {ms:.1f} | {row.get('ms_per_call_bf16', '-')} |",
+                      flush=True)
+                rows.append(row)
     print(json.dumps({"impl": "torch", "torch": torch.__version__, "model": "vits14",
                       "threads": a.threads, "secs": a.secs, "reps": a.reps, "results": rows}))
 

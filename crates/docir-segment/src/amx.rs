@@ -87,15 +87,14 @@ pub(crate) struct PackedBf16 {
     data: Vec<u16>,
 }
 
-/// Round-to-nearest-even f32 → bf16 (NaN stays NaN).
+/// Round-to-nearest-even f32 → bf16 (NaN stays NaN). Branch-free (a select), so the
+/// conversion loops vectorise.
 #[inline(always)]
 fn bf16(x: f32) -> u16 {
     let b = x.to_bits();
-    if x.is_nan() {
-        return ((b >> 16) | 0x40) as u16;
-    }
-    let round = 0x7FFF + ((b >> 16) & 1);
-    (b.wrapping_add(round) >> 16) as u16
+    let rounded = b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16;
+    let nan = (b >> 16) | 0x40;
+    (if b & 0x7FFF_FFFF > 0x7F80_0000 { nan } else { rounded }) as u16
 }
 
 impl PackedBf16 {
@@ -161,33 +160,60 @@ impl TileConfig {
     }
 }
 
-/// `c[32 × 32] = a · B` for one 32-column block `nb` of `w`: row `r` of `a` is the `kp`
-/// bf16 values from `a[r · a_rs]` on (rows may overlap), `c` f32 rows of 32.
+/// `C[32 × 32] (+)= a · B` for one 32-column block `nb` of `w`: row `r` of `a` is the `kp`
+/// bf16 values from `a[r · a_rs]` on (rows may overlap); `C` is 32 rows of 32 f32 at `c`,
+/// `c_rs` values apart, read first when `acc` (else overwritten).
 ///
 /// # Safety
 /// [`available`] is true and the tile configuration of [`TileConfig::new`] is loaded on
-/// this thread; `a.len() ≥ 31 · a_rs + kp` where `kp` is `w`'s padded depth, `nb < np / 32`,
-/// `c.len() ≥ 32 · 32`.
+/// this thread; `a.len() ≥ 31 · a_rs + kp` where `kp` is `w`'s padded depth, `nb < np / 32`;
+/// `c` is valid for reads and writes of 32 rows of 32 f32 `c_rs ≥ 32` values apart, and
+/// overlaps neither `a` nor `w`.
 #[cfg(target_arch = "x86_64")]
-unsafe fn block_32x32(a: &[u16], a_rs: usize, w: &PackedBf16, nb: usize, c: &mut [f32]) {
+unsafe fn block_32x32(
+    a: &[u16],
+    a_rs: usize,
+    w: &PackedBf16,
+    nb: usize,
+    c: *mut f32,
+    c_rs: usize,
+    acc: bool,
+) {
     let kp = w.kp;
-    debug_assert!(a.len() >= (BLOCK - 1) * a_rs + kp && c.len() >= BLOCK * BLOCK);
+    debug_assert!(a.len() >= (BLOCK - 1) * a_rs + kp && c_rs >= BLOCK);
     let a_stride = a_rs * 2;
-    let c_stride = BLOCK * 4;
+    let c_stride = c_rs * 4;
     // SAFETY: every tile load reads 16 rows of 64 bytes at its stride: from `a`, rows 0–15
     // or 16–31 from column `kb · 32` (the last byte read is below `31 · a_rs + kp` values,
     // inside `a` by the contract); from a packed tile of `w` (512 values, rows of 64 bytes,
-    // `2·nb + 1 < np / 16`); the stores write 16 rows of 64 bytes into `c` (32 rows of 32 f32:
-    // the 16-column halves at 0 and 64 bytes, rows 0–15 and 16–31). The caller configured the
-    // tiles.
+    // `2·nb + 1 < np / 16`); the accumulator loads and stores touch 16 rows of 64 bytes of
+    // `C` each (the 16-column halves at 0 and 16 values, rows 0–15 and 16–31), inside the
+    // 32 × 32 block the contract makes valid. The caller configured the tiles.
     unsafe {
-        core::arch::asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack)
-        );
+        let (c00, c01) = (c, c.add(TILE_ROWS));
+        let (c10, c11) = (c.add(TILE_ROWS * c_rs), c.add(TILE_ROWS * c_rs + TILE_ROWS));
+        if acc {
+            core::arch::asm!(
+                "tileloadd tmm0, [{c00} + {sc}*1]",
+                "tileloadd tmm1, [{c01} + {sc}*1]",
+                "tileloadd tmm2, [{c10} + {sc}*1]",
+                "tileloadd tmm3, [{c11} + {sc}*1]",
+                c00 = in(reg) c00,
+                c01 = in(reg) c01,
+                c10 = in(reg) c10,
+                c11 = in(reg) c11,
+                sc = in(reg) c_stride,
+                options(nostack, readonly)
+            );
+        } else {
+            core::arch::asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nostack, nomem)
+            );
+        }
         for kb in 0..kp / TILE_K {
             let a0 = a.as_ptr().add(kb * TILE_K);
             let a1 = a.as_ptr().add(TILE_ROWS * a_rs + kb * TILE_K);
@@ -195,11 +221,11 @@ unsafe fn block_32x32(a: &[u16], a_rs: usize, w: &PackedBf16, nb: usize, c: &mut
             let b1 = w.tile(2 * nb + 1, kb).as_ptr();
             core::arch::asm!(
                 "tileloadd tmm4, [{a0} + {sa}*1]",
-                "tileloadd tmm5, [{a1} + {sa}*1]",
                 "tileloadd tmm6, [{b0} + {sb}*1]",
-                "tileloadd tmm7, [{b1} + {sb}*1]",
                 "tdpbf16ps tmm0, tmm4, tmm6",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
                 "tdpbf16ps tmm1, tmm4, tmm7",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
                 "tdpbf16ps tmm2, tmm5, tmm6",
                 "tdpbf16ps tmm3, tmm5, tmm7",
                 a0 = in(reg) a0,
@@ -211,16 +237,15 @@ unsafe fn block_32x32(a: &[u16], a_rs: usize, w: &PackedBf16, nb: usize, c: &mut
                 options(nostack, readonly)
             );
         }
-        let c0 = c.as_mut_ptr();
         core::arch::asm!(
             "tilestored [{c00} + {sc}*1], tmm0",
             "tilestored [{c01} + {sc}*1], tmm1",
             "tilestored [{c10} + {sc}*1], tmm2",
             "tilestored [{c11} + {sc}*1], tmm3",
-            c00 = in(reg) c0,
-            c01 = in(reg) c0.add(TILE_ROWS),
-            c10 = in(reg) c0.add(TILE_ROWS * BLOCK),
-            c11 = in(reg) c0.add(TILE_ROWS * BLOCK + TILE_ROWS),
+            c00 = in(reg) c00,
+            c01 = in(reg) c01,
+            c10 = in(reg) c10,
+            c11 = in(reg) c11,
             sc = in(reg) c_stride,
             options(nostack)
         );
@@ -229,9 +254,26 @@ unsafe fn block_32x32(a: &[u16], a_rs: usize, w: &PackedBf16, nb: usize, c: &mut
 
 /// Rounds `src` to bf16 into `dst` (the shorter length).
 pub(crate) fn to_bf16(dst: &mut [u16], src: &[f32]) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d = bf16(*s);
+    #[inline(always)]
+    fn generic(dst: &mut [u16], src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = bf16(*s);
+        }
     }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f,avx512bw")]
+        fn wide(dst: &mut [u16], src: &[f32]) {
+            generic(dst, src)
+        }
+        // Every CPU with AMX has AVX-512F and BW.
+        if available() {
+            // SAFETY: AMX-BF16 CPUs (Sapphire Rapids on) have AVX-512F and AVX-512BW.
+            unsafe { wide(dst, src) };
+            return;
+        }
+    }
+    generic(dst, src)
 }
 
 /// How long an `a` operand of `rows` rows `a_rs` apart must be for [`matmul`]: the last
@@ -288,12 +330,20 @@ pub(crate) fn matmul(
                 let nr = BLOCK.min(task_rows - rb);
                 let ab = &a[(row0 + rb) * a_rs..];
                 for nb in 0..w.np / BLOCK {
-                    // SAFETY: the configuration above is loaded on this thread; `ab` holds
-                    // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
-                    // this block starts at a multiple of 32 rows below `rows`); `nb < np / 32`;
-                    // `c` is 32 × 32.
-                    unsafe { block_32x32(ab, a_rs, w, nb, &mut c) };
                     let nc = BLOCK.min(n - nb * BLOCK);
+                    if nr == BLOCK && nc == BLOCK {
+                        let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
+                        // SAFETY: the configuration above is loaded on this thread; `ab` holds
+                        // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
+                        // this block starts at a multiple of 32 rows below `rows`);
+                        // `nb < np / 32`; the 32 × 32 block of `out` at row `rb`, column
+                        // `nb · 32`, rows `n ≥ 32` apart, is inside `out` (32 whole rows and
+                        // columns remain) and borrowed exclusively.
+                        unsafe { block_32x32(ab, a_rs, w, nb, d, n, acc) };
+                        continue;
+                    }
+                    // SAFETY: as above, into the 32 × 32 scratch `c` (rows 32 apart).
+                    unsafe { block_32x32(ab, a_rs, w, nb, c.as_mut_ptr(), BLOCK, false) };
                     for r in 0..nr {
                         let d = &mut out[(rb + r) * n + nb * BLOCK..][..nc];
                         let s = &c[r * BLOCK..][..nc];

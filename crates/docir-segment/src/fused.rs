@@ -395,12 +395,14 @@ fn attention(
     n: usize,
     c: usize,
     heads: usize,
+    bf16: bool,
 ) -> candle_core::Result<()> {
     if heads == 0 || n == 0 || c == 0 {
         return Ok(());
     }
     let hd = c / heads;
     let scale = 1.0 / (hd as f32).sqrt();
+    let bf16 = bf16 && crate::amx::available();
     let per: Vec<candle_core::Result<Vec<f32>>> = (0..b * heads)
         .into_par_iter()
         .map(|job| {
@@ -409,6 +411,9 @@ fn attention(
             let q = qkv.get(base..).ok_or_else(|| extent_error("q"))?;
             let k = qkv.get(base + c..).ok_or_else(|| extent_error("k"))?;
             let v = qkv.get(base + 2 * c..).ok_or_else(|| extent_error("v"))?;
+            if bf16 {
+                return attention_head_bf16(q, k, v, n, hd, 3 * c, scale);
+            }
             let mut s = vec![0f32; n * n];
             matmul(
                 &mut s,
@@ -462,6 +467,49 @@ fn attention(
     Ok(())
 }
 
+/// One head's `softmax(scale · Q Kᵀ) V` with both products in bf16 on AMX tiles: `q`, `k`,
+/// `v` hold `n` rows of `hd` values `rs` apart; returns `[n × hd]`. Kᵀ and V are packed per
+/// call (O(n·hd), against O(n²·hd) for the products).
+fn attention_head_bf16(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    n: usize,
+    hd: usize,
+    rs: usize,
+    scale: f32,
+) -> candle_core::Result<Vec<f32>> {
+    use crate::amx::{matmul, operand_len, to_bf16, PackedBf16};
+    let last = (n - 1) * rs + hd;
+    if q.len() < last || k.len() < last || v.len() < last {
+        return Err(extent_error("attention operand"));
+    }
+    let msg = candle_core::Error::Msg;
+    // Kᵀ: element (i < hd, token j) at k[j · rs + i].
+    let kt = PackedBf16::pack(k, hd, n, 1, rs).ok_or_else(|| extent_error("k"))?;
+    let kp = hd.div_ceil(32) * 32;
+    let mut qa = vec![0u16; operand_len(n, kp, &kt)];
+    for (t, row) in qa.chunks_mut(kp).take(n).enumerate() {
+        to_bf16(row, &q[t * rs..t * rs + hd]);
+    }
+    let mut s = vec![0f32; n * n];
+    matmul(&mut s, &qa, kp, &kt, false, 1).map_err(msg)?;
+    for x in &mut s {
+        *x *= scale;
+    }
+    softmax_rows(&mut s, n);
+    // V: element (token i, j < hd) at v[i · rs + j].
+    let vp = PackedBf16::pack(v, n, hd, rs, 1).ok_or_else(|| extent_error("v"))?;
+    let np = n.div_ceil(32) * 32;
+    let mut sa = vec![0u16; operand_len(n, np, &vp)];
+    for (row, src) in sa.chunks_mut(np).zip(s.chunks_exact(n)) {
+        to_bf16(row, src);
+    }
+    let mut o = vec![0f32; n * hd];
+    matmul(&mut o, &sa, np, &vp, false, 1).map_err(msg)?;
+    Ok(o)
+}
+
 /// One pre-norm block's parameters as flat slices (PyTorch layouts).
 pub(crate) struct BlockParams<'a> {
     pub norm1_w: &'a [f32],
@@ -480,6 +528,8 @@ pub(crate) struct BlockParams<'a> {
     pub ls2: &'a [f32],
     pub eps: f32,
     pub heads: usize,
+    /// The attention's two products in bf16 on AMX tiles (where available).
+    pub attn_bf16: bool,
 }
 
 /// The contiguous `f32` data of CPU tensors, borrowed from their storage guards (taken with
@@ -531,7 +581,7 @@ pub(crate) fn block_forward(
     layer_norm_rows(&mut y, x, p.norm1_w, p.norm1_b, p.eps);
     let mut qkv = vec![0f32; rows * 3 * c];
     linear(&mut qkv, &y, p.qkv_w, Some(p.qkv_b), c)?;
-    attention(&mut y, &qkv, b, n, c, p.heads)?;
+    attention(&mut y, &qkv, b, n, c, p.heads, p.attn_bf16)?;
     drop(qkv);
     let mut proj = vec![0f32; rows * c];
     linear(&mut proj, &y, p.proj_w, None, c)?;
@@ -787,6 +837,16 @@ pub(crate) mod test_access {
         c: usize,
         heads: usize,
     ) -> candle_core::Result<()> {
-        super::attention(out, qkv, b, n, c, heads)
+        super::attention(out, qkv, b, n, c, heads, false)
+    }
+    pub(crate) fn attention_bf16(
+        out: &mut [f32],
+        qkv: &[f32],
+        b: usize,
+        n: usize,
+        c: usize,
+        heads: usize,
+    ) -> candle_core::Result<()> {
+        super::attention(out, qkv, b, n, c, heads, true)
     }
 }

@@ -267,6 +267,7 @@ impl Block {
             ls2: s[14],
             eps: self.norm1.eps,
             heads: self.heads,
+            attn_bf16: packed.is_some(),
         };
         if self.norm2.eps != self.norm1.eps {
             return Ok(None);
@@ -715,6 +716,24 @@ mod fused_tests {
         .unwrap();
         let got = Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap();
         assert!(max_rel(&got, &want) < 1e-5);
+        if crate::amx::available() {
+            let mut got = vec![0f32; b * n * c];
+            k::attention_bf16(
+                &mut got,
+                &qkv.flatten_all().unwrap().to_vec1().unwrap(),
+                b,
+                n,
+                c,
+                heads,
+            )
+            .unwrap();
+            let got = Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap();
+            let e = max_rel(&got, &want);
+            assert!(
+                e > 0.0 && e < 3e-2,
+                "bf16 attention: relative difference {e}"
+            );
+        }
     }
 
     fn randomised_params(cfg: &VitConfig) -> TensorMap {
