@@ -62,11 +62,13 @@ impl<'a> Src<'a> {
                 view,
                 groups,
             } => {
-                let mut out = vec![0f32; nb * img];
-                for (k, dst) in out.chunks_exact_mut(img).enumerate() {
+                // Appended image by image: zeroing the block first was a pass as long as
+                // the conversion.
+                let mut out = Vec::with_capacity(nb * img);
+                for k in 0..nb {
                     let (n, g) = ((i0 + k) / groups, (i0 + k) % groups);
                     let off = ((n * views + view) * groups + g) * img;
-                    u8_to_f32(dst, &data[off..off + img], scale);
+                    u8_to_f32_append(&mut out, &data[off..off + img], scale);
                 }
                 alloc::borrow::Cow::Owned(out)
             }
@@ -74,26 +76,41 @@ impl<'a> Src<'a> {
     }
 }
 
-/// `dst[i] = src[i] · scale`, 16 lanes at a time on AVX-512 CPUs (the baseline target's
-/// version of the same loop ran at ~2 cycles per value, 8 % of a training run).
-fn u8_to_f32(dst: &mut [f32], src: &[u8], scale: f32) {
+/// `src[i] · scale` appended to `out`, 16 lanes at a time on AVX-512 CPUs (the baseline
+/// target's version of the same loop ran at ~2 cycles per value, 8 % of a training run);
+/// written in place, without zeroing the floats first.
+fn u8_to_f32_append(out: &mut Vec<f32>, src: &[u8], scale: f32) {
+    let start = out.len();
+    out.reserve(src.len());
+    let spare = &mut out.spare_capacity_mut()[..src.len()];
     #[cfg(target_arch = "x86_64")]
     if let Some(cpu) = Avx512::detect() {
-        u8_to_f32_avx512(cpu, dst, src, scale);
-        return;
+        u8_to_f32_avx512_uninit(cpu, spare, src, scale);
+    } else {
+        for (d, s) in spare.iter_mut().zip(src) {
+            d.write(f32::from(*s) * scale);
+        }
     }
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d = f32::from(*s) * scale;
+    #[cfg(not(target_arch = "x86_64"))]
+    for (d, s) in spare.iter_mut().zip(src) {
+        d.write(f32::from(*s) * scale);
     }
+    // SAFETY: the loop above wrote all `src.len()` floats after `start`, within capacity.
+    unsafe { out.set_len(start + src.len()) };
 }
 
-/// [`u8_to_f32`] compiled for AVX-512 (the same loop: the same values, bit for bit).
+/// The loop of [`u8_to_f32_append`] compiled for AVX-512 (the same values, bit for bit).
 #[cfg(target_arch = "x86_64")]
-fn u8_to_f32_avx512(_cpu: Avx512, dst: &mut [f32], src: &[u8], scale: f32) {
+fn u8_to_f32_avx512_uninit(
+    _cpu: Avx512,
+    dst: &mut [core::mem::MaybeUninit<f32>],
+    src: &[u8],
+    scale: f32,
+) {
     #[target_feature(enable = "avx512f")]
-    fn convert(dst: &mut [f32], src: &[u8], scale: f32) {
+    fn convert(dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
         for (d, s) in dst.iter_mut().zip(src) {
-            *d = f32::from(*s) * scale;
+            d.write(f32::from(*s) * scale);
         }
     }
     // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
@@ -166,8 +183,243 @@ fn micro_portable<const R: usize, const V: usize>(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Epilogue, LANES};
+    use super::{Epilogue, Geom, LANES};
     use core::arch::x86_64::*;
+    use core::mem::MaybeUninit;
+
+    /// Transposes the 16 × 16 block `r` (row i, lane j → row j, lane i) in registers.
+    #[target_feature(enable = "avx512f")]
+    fn transpose16(r: &mut [__m512; 16]) {
+        let mut u = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            u[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+            u[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+        }
+        // Per 128-bit lane L: r[4g + m] = rows 4g..4g+4 of column 4L + m.
+        for g in 0..4 {
+            let (a, b, c, d) = (u[4 * g], u[4 * g + 1], u[4 * g + 2], u[4 * g + 3]);
+            r[4 * g] = _mm512_shuffle_ps::<0x44>(a, c);
+            r[4 * g + 1] = _mm512_shuffle_ps::<0xEE>(a, c);
+            r[4 * g + 2] = _mm512_shuffle_ps::<0x44>(b, d);
+            r[4 * g + 3] = _mm512_shuffle_ps::<0xEE>(b, d);
+        }
+        for h in 0..2 {
+            for m in 0..4 {
+                let (a, b) = (r[8 * h + m], r[8 * h + 4 + m]);
+                u[8 * h + m] = _mm512_shuffle_f32x4::<0x88>(a, b);
+                u[8 * h + 4 + m] = _mm512_shuffle_f32x4::<0xDD>(a, b);
+            }
+        }
+        for m in 0..8 {
+            r[m] = _mm512_shuffle_f32x4::<0x88>(u[m], u[8 + m]);
+            r[8 + m] = _mm512_shuffle_f32x4::<0xDD>(u[m], u[8 + m]);
+        }
+    }
+
+    /// `dw[o·K + t] += Σ_p G[p·16 + o] · x_t(p)` over the `nb` NCHW images of `xb` and their
+    /// output gradients `gb` (`[nb·P, 16]`), for the layer of [`patch_forward`].
+    ///
+    /// A vector holds 16 consecutive inputs of one window row: four positions × their four
+    /// `kx` taps, contiguous in the image, so no input is rearranged. The gradient, transposed
+    /// once per image (`Gᵀ[o, p]`), is spread to match (each position's value over its four
+    /// lanes, one permute), and a tile of 4 channels × 4 window rows `(c, ky)` accumulates
+    /// over every position of the block; at the end the four positions' lanes are summed per
+    /// `kx`. The positions are summed in four interleaved partial sums, so the result
+    /// differs from the general kernel's by float rounding.
+    pub(super) fn patch_weight_grad(
+        _cpu: super::Avx512,
+        xb: &[f32],
+        nb: usize,
+        gb: &[f32],
+        g: &Geom,
+        dw: &mut [f32],
+    ) {
+        #[target_feature(enable = "avx512f")]
+        #[allow(clippy::needless_range_loop)]
+        fn run(xb: &[f32], nb: usize, gb: &[f32], g: &Geom, dw: &mut [f32]) {
+            let (c, h, wd, oh, ow) = (g.c, g.h, g.w, g.oh, g.ow);
+            let (k, p, img) = (c * 16, oh * ow, c * h * wd);
+            assert!(g.o == LANES && g.kh == 4 && g.kw == 4 && g.stride == 4);
+            assert!(ow.is_multiple_of(LANES) && 4 * oh <= h && 4 * ow <= wd);
+            assert!(xb.len() >= nb * img && gb.len() >= nb * p * LANES && dw.len() >= LANES * k);
+            // Gᵀ per image: gt[(i·16 + o)·P + p] = G[(i·P + p)·16 + o].
+            let mut gt = vec![0f32; nb * LANES * p];
+            let (gp, tp) = (gb.as_ptr(), gt.as_mut_ptr());
+            for i in 0..nb {
+                for p0 in (0..p).step_by(LANES) {
+                    // SAFETY: p0 + 16 ≤ P (P = OH·OW, OW a multiple of 16), so the 16 rows
+                    // (i·P + p0 + j)·16 .. + 16 lie in gb, and (i·16 + o)·P + p0 + 16 ≤
+                    // nb·16·P = gt.len().
+                    unsafe {
+                        let mut r: [__m512; 16] = core::array::from_fn(|j| {
+                            _mm512_loadu_ps(gp.add((i * p + p0 + j) * LANES))
+                        });
+                        transpose16(&mut r);
+                        for (o, v) in r.iter().enumerate() {
+                            _mm512_storeu_ps(tp.add((i * LANES + o) * p + p0), *v);
+                        }
+                    }
+                }
+            }
+            // For quad q of a 16-position vector, lane l takes position 4q + l/4.
+            let spread: [__m512i; 4] = core::array::from_fn(|q| {
+                let v: [i32; 16] = core::array::from_fn(|l| (4 * q + l / 4) as i32);
+                // SAFETY: 16 i32s are 64 bytes; unaligned loads are allowed.
+                unsafe { _mm512_loadu_si512(v.as_ptr().cast()) }
+            });
+            let xp = xb.as_ptr();
+            let tp = gt.as_ptr();
+            let runs = 4 * c;
+            for og in (0..LANES).step_by(4) {
+                for rg in (0..runs).step_by(4) {
+                    let mut acc = [[_mm512_setzero_ps(); 4]; 4];
+                    // Row offsets (in an image) of the tile's four window rows at oy = 0.
+                    let rows: [usize; 4] = core::array::from_fn(|b| {
+                        let (ci, ky) = ((rg + b) / 4, (rg + b) % 4);
+                        (ci * h + ky) * wd
+                    });
+                    for i in 0..nb {
+                        for oy in 0..oh {
+                            for ox0 in (0..ow).step_by(LANES) {
+                                let pp = oy * ow + ox0;
+                                // SAFETY: (i·16 + og + a)·P + pp + 16 ≤ nb·16·P (pp + 16 ≤ P).
+                                let gv: [__m512; 4] = core::array::from_fn(|a| unsafe {
+                                    _mm512_loadu_ps(tp.add((i * LANES + og + a) * p + pp))
+                                });
+                                let base = i * img + 4 * oy * wd + 4 * ox0;
+                                for q in 0..4 {
+                                    let gq: [__m512; 4] = core::array::from_fn(|a| {
+                                        _mm512_permutexvar_ps(spread[q], gv[a])
+                                    });
+                                    for b in 0..4 {
+                                        // SAFETY: row (ci, 4oy + ky) of image i, from column
+                                        // 4·ox0 + 16q, 16 floats: 4·ox0 + 64 ≤ 4·OW ≤ W.
+                                        let x = unsafe {
+                                            _mm512_loadu_ps(xp.add(base + rows[b] + 16 * q))
+                                        };
+                                        for a in 0..4 {
+                                            acc[a][b] = _mm512_fmadd_ps(gq[a], x, acc[a][b]);
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            let v = acc[a][b];
+                            let v = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0x4E>(v, v));
+                            let v = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0xB1>(v, v));
+                            let at = (og + a) * k + (rg + b) * 4;
+                            // SAFETY: at + 4 ≤ 16·K ≤ dw.len().
+                            unsafe {
+                                let d = dw.as_mut_ptr().add(at);
+                                _mm_storeu_ps(
+                                    d,
+                                    _mm_add_ps(_mm_loadu_ps(d), _mm512_castps512_ps128(v)),
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
+        unsafe { run(xb, nb, gb, g, dw) }
+    }
+
+    /// One NCHW image `xi` through a layer with kernel = stride = 4 and 16 output channels
+    /// (`w` OIHW, `K = C·16` taps in `(c, ky, kx)` order), output channels-last:
+    /// `out[(oy·OW + ox)·16 + o] = act(Σ_t w[o·K + t] · x_t(oy, ox) + bias[o])`.
+    ///
+    /// A tile is 16 positions (a vector) × the 16 channels (16 accumulators): per window row
+    /// `(c, ky)` four loads give the 64 inputs of the 16 windows, two permutes and a blend per
+    /// `kx` give each tap's input vector, and 16 multiply-adds with the weights broadcast from
+    /// memory use it; the finished tile is transposed in registers and stored channels-last.
+    /// The taps are summed in the order of the general kernel (t = 0, 1, …, from zero, then
+    /// the bias, then ReLU), so the result is the same bit for bit.
+    pub(super) fn patch_forward(
+        _cpu: super::Avx512,
+        xi: &[f32],
+        g: &Geom,
+        w: &[f32],
+        bias: &[f32],
+        relu: bool,
+        out: &mut [MaybeUninit<f32>],
+    ) {
+        #[target_feature(enable = "avx512f")]
+        #[allow(clippy::needless_range_loop)]
+        fn run(
+            xi: &[f32],
+            g: &Geom,
+            w: &[f32],
+            bias: &[f32],
+            relu: bool,
+            out: &mut [MaybeUninit<f32>],
+        ) {
+            let (c, h, wd, oh, ow) = (g.c, g.h, g.w, g.oh, g.ow);
+            let k = c * 16;
+            assert!(g.o == LANES && g.kh == 4 && g.kw == 4 && g.stride == 4);
+            assert!(ow.is_multiple_of(LANES) && 4 * oh <= h && 4 * ow <= wd);
+            assert!(xi.len() >= c * h * wd && w.len() >= LANES * k && bias.len() >= LANES);
+            assert!(out.len() >= oh * ow * LANES);
+            // For kx, lane j picks element 4(j mod 8) + kx of the 32 in (lo, hi).
+            let idx: [__m512i; 4] = core::array::from_fn(|kx| {
+                let v: [i32; 16] = core::array::from_fn(|j| (4 * (j % 8) + kx) as i32);
+                // SAFETY: 16 i32s are 64 bytes; unaligned loads are allowed.
+                unsafe { _mm512_loadu_si512(v.as_ptr().cast()) }
+            });
+            // SAFETY: bias has 16 floats (asserted).
+            let bv = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
+            let zero = _mm512_setzero_ps();
+            let (xp, wp, op) = (xi.as_ptr(), w.as_ptr(), out.as_mut_ptr().cast::<f32>());
+            for oy in 0..oh {
+                for ox0 in (0..ow).step_by(LANES) {
+                    let mut acc = [zero; 16];
+                    for ci in 0..c {
+                        for ky in 0..4 {
+                            let row = (ci * h + 4 * oy + ky) * wd + 4 * ox0;
+                            // SAFETY: 4·ox0 + 64 ≤ 4·OW ≤ W, so the 64 floats from `row` lie
+                            // in image row (ci, 4oy + ky), inside xi (asserted extents).
+                            let z = unsafe {
+                                let p = xp.add(row);
+                                [
+                                    _mm512_loadu_ps(p),
+                                    _mm512_loadu_ps(p.add(16)),
+                                    _mm512_loadu_ps(p.add(32)),
+                                    _mm512_loadu_ps(p.add(48)),
+                                ]
+                            };
+                            for kx in 0..4 {
+                                let lo = _mm512_permutex2var_ps(z[0], idx[kx], z[1]);
+                                let hi = _mm512_permutex2var_ps(z[2], idx[kx], z[3]);
+                                let b = _mm512_mask_blend_ps(0xFF00, lo, hi);
+                                let t = (ci * 4 + ky) * 4 + kx;
+                                for o in 0..16 {
+                                    // SAFETY: o·K + t < 16·K ≤ w.len().
+                                    let wv = unsafe { _mm512_set1_ps(*wp.add(o * k + t)) };
+                                    acc[o] = _mm512_fmadd_ps(b, wv, acc[o]);
+                                }
+                            }
+                        }
+                    }
+                    // acc[o] lane j: channel o of position ox0 + j; after the transpose
+                    // acc[j] holds the 16 channels of position ox0 + j.
+                    transpose16(&mut acc);
+                    for (j, a) in acc.iter().enumerate() {
+                        let mut y = _mm512_add_ps(*a, bv);
+                        if relu {
+                            y = _mm512_max_ps(y, zero);
+                        }
+                        // SAFETY: (oy·OW + ox0 + j)·16 + 16 ≤ OH·OW·16 ≤ out.len().
+                        unsafe { _mm512_storeu_ps(op.add((oy * ow + ox0 + j) * LANES), y) };
+                    }
+                }
+            }
+        }
+        // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
+        unsafe { run(xi, g, w, bias, relu, out) }
+    }
 
     /// `acc[r][v] = Σ_t a[rows[r] + steps[t]] · b[t·b_stride + 16v .. +16]`, then for the
     /// first `nr` rows `out[rows_out[r] + 16v ..] = act((out +) acc + bias)`.
@@ -282,6 +534,14 @@ impl<'a> OutBuf<'a> {
             init: false,
             _borrow: core::marker::PhantomData,
         }
+    }
+
+    /// The floats as possibly uninitialised memory (for code that only writes them).
+    fn as_uninit(&mut self) -> &mut [core::mem::MaybeUninit<f32>] {
+        // SAFETY: built from an exclusive borrow of `len` floats (initialised or not) at `ptr`
+        // that lives for 'a; `MaybeUninit` asks nothing of the values, and `self` is borrowed
+        // mutably for the slice's lifetime.
+        unsafe { core::slice::from_raw_parts_mut(self.ptr.cast(), self.len) }
     }
 
     /// The floats as a slice, for the portable kernel.
@@ -456,6 +716,10 @@ struct Plan {
     taps: Vec<usize>,
     /// Offset of each output position's window corner within one image.
     corners: Vec<usize>,
+    /// [`Plan::k_order`].
+    k_order: Vec<usize>,
+    /// The fused kernel of an image layer with 16 output channels (see [`Plan::patch`]).
+    patch: bool,
     fast: Option<Avx512>,
 }
 
@@ -510,6 +774,8 @@ impl Plan {
             }
         }
         Ok(Self {
+            k_order: Self::k_order(&g, input),
+            patch: Self::patch(&g, input, spec, fast),
             g,
             input,
             taps,
@@ -541,29 +807,48 @@ impl Plan {
     fn pack(&self, w: &[f32], k_major: bool) -> Vec<f32> {
         let (o, k) = (self.g.o, self.g.k());
         let mut p = vec![0f32; k * o];
-        for oc in 0..o {
-            for (ki, kk) in self.k_order().enumerate() {
+        for (oc, wo) in w.chunks_exact(k).take(o).enumerate() {
+            for (ki, &kk) in self.k_order.iter().enumerate() {
                 let at = if k_major { ki * o + oc } else { oc * k + ki };
-                p[at] = w[oc * k + kk];
+                p[at] = wo[kk];
             }
         }
         p
     }
 
-    /// For each packed `k`, its index in the OIHW weight's `(c, ky, kx)` order.
-    fn k_order(&self) -> impl Iterator<Item = usize> + '_ {
-        let g = &self.g;
+    /// For each packed `k`, its index in the OIHW weight's `(c, ky, kx)` order (a table: the
+    /// two divisions per weight of computing it cost 4 % of a training run).
+    fn k_order(g: &Geom, input: ActLayout) -> Vec<usize> {
         let (c, kh, kw) = (g.c, g.kh, g.kw);
-        let nhwc = self.input == ActLayout::Nhwc;
-        (0..g.k()).map(move |ki| {
-            if nhwc {
-                let (tap, ci) = (ki / c, ki % c);
-                let (ky, kx) = (tap / kw, tap % kw);
-                (ci * kh + ky) * kw + kx
-            } else {
-                ki
-            }
-        })
+        let nhwc = input == ActLayout::Nhwc;
+        (0..g.k())
+            .map(move |ki| {
+                if nhwc {
+                    let (tap, ci) = (ki / c, ki % c);
+                    let (ky, kx) = (tap / kw, tap % kw);
+                    (ci * kh + ky) * kw + kx
+                } else {
+                    ki
+                }
+            })
+            .collect()
+    }
+
+    /// Whether the layer takes [`avx512::patch_forward`] (the same sums as the general kernel,
+    /// bit for bit) and [`avx512::patch_weight_grad`] (another order): on AVX-512 CPUs, an NCHW input
+    /// (the images) with kernel = stride = 4, 16 output channels and whole 16-position rows
+    /// of output (the compact encoder's first layer at 64² or 128²). With the output channels
+    /// as the general kernel's vectors (one vector) every multiply-add there needs its own
+    /// broadcast input value, and that layer ran at a quarter of the FMA peak.
+    fn patch(g: &Geom, input: ActLayout, spec: ConvSpec, fast: Option<Avx512>) -> bool {
+        fast.is_some()
+            && input == ActLayout::Nchw
+            && !spec.input_grad
+            && g.o == LANES
+            && g.kh == 4
+            && g.kw == 4
+            && g.stride == 4
+            && g.ow.is_multiple_of(LANES)
     }
 
     fn forward(&self, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
@@ -587,6 +872,15 @@ impl Plan {
             let i0 = bi * bsz;
             let xb = x.block(i0, nb, g.img());
             let xb: &[f32] = &xb;
+            #[cfg(target_arch = "x86_64")]
+            if let (true, Some(cpu)) = (self.patch, self.fast) {
+                let mut out_b = out_b;
+                let out = out_b.as_uninit();
+                for (xi, oi) in xb.chunks_exact(g.img()).zip(out.chunks_exact_mut(p * o)) {
+                    avx512::patch_forward(cpu, xi, g, w, bias, relu, oi);
+                }
+                return;
+            }
             let rows_a = self.corners_of(nb);
             let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
             tiles(
@@ -618,7 +912,8 @@ impl Plan {
             .for_each(|(bi, ob)| block(bi, OutBuf::uninit(ob)));
         // SAFETY: the blocks cover 0..len, and in each the tiles store every element: rows
         // i·o for all nb·p positions × all o/16 vectors, the first pass over the steps without
-        // accumulation (a panic before this line leaves the Vec empty).
+        // accumulation; `patch_forward` stores all p·16 of each image (a panic before this
+        // line leaves the Vec empty).
         unsafe { out.set_len(len) };
         out
     }
@@ -663,9 +958,20 @@ impl Plan {
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
+            // The fused first layer's weight gradient, `[O, K]` (its own summation order).
+            #[cfg(target_arch = "x86_64")]
+            let fused = match (self.patch, self.fast) {
+                (true, Some(cpu)) => {
+                    avx512::patch_weight_grad(cpu, xb, nb, gb, g, &mut dwp);
+                    true
+                }
+                _ => false,
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let fused = false;
             // Every tile of taps streams the positions' inputs and gradients: a few hundred
             // positions at a time keep both in L2.
-            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
+            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate().filter(|_| !fused) {
                 let p0 = pi * DW_POSITIONS;
                 tiles(
                     xb,
@@ -726,8 +1032,12 @@ impl Plan {
             dwp.iter_mut().zip(pw).for_each(|(x, y)| *x += y);
             db.iter_mut().zip(pb).for_each(|(x, y)| *x += y);
         }
+        if self.patch && self.fast.is_some() {
+            // Already `[O, K]`, in the OIHW order (NCHW taps are in that order).
+            return (dx, dwp, db);
+        }
         let mut dw = vec![0f32; o * k];
-        for (ki, kk) in self.k_order().enumerate() {
+        for (ki, &kk) in self.k_order.iter().enumerate() {
             for oc in 0..o {
                 dw[oc * k + kk] = dwp[ki * o + oc];
             }
@@ -1328,6 +1638,57 @@ mod tests {
     }
 
     #[test]
+    fn the_fused_first_layer_is_the_general_kernel_bit_for_bit() {
+        let Some(cpu) = Avx512::detect() else {
+            return;
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(41);
+        // 64² (one 16-position tile per output row) and 128 × 64 (two), 3 and 4 channels.
+        for (n, c, h, wd) in [(5, 4, 64, 64), (3, 3, 68, 128)] {
+            let spec = ConvSpec {
+                input_grad: false,
+                ..ConvSpec::new(4)
+            };
+            let plan = Plan::new(
+                &[n, c, h, wd],
+                ActLayout::Nchw,
+                &[16, c, 4, 4],
+                spec,
+                Some(cpu),
+            )
+            .unwrap();
+            assert!(plan.patch);
+            let mut general = plan.clone();
+            general.patch = false;
+            let x = rand_vec(n * c * h * wd, &mut rng);
+            let w = rand_vec(16 * c * 16, &mut rng);
+            let b = rand_vec(16, &mut rng);
+            for relu in [false, true] {
+                let (y, z) = (
+                    plan.forward(&x, &w, &b, relu),
+                    general.forward(&x, &w, &b, relu),
+                );
+                assert!(y.iter().zip(&z).all(|(a, b)| a.to_bits() == b.to_bits()));
+                assert!(y.iter().any(|&v| v != 0.0));
+            }
+            // The weight gradient sums in another order: equal up to rounding.
+            let gm = rand_vec(n * plan.g.p() * 16, &mut rng);
+            let (_, dw, db) = plan.backward(&x, &w, &gm, false);
+            let (_, dw_ref, db_ref) = general.backward(&x, &w, &gm, false);
+            let scale = dw_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = dw
+                .iter()
+                .zip(&dw_ref)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= 1e-5 * scale,
+                "weight gradient differs: {err} of {scale}"
+            );
+            assert_eq!(db, db_ref);
+        }
+    }
+
+    #[test]
     fn unsupported_shapes_fall_back_with_the_same_result() {
         // O = 5 is no multiple of 16; padding 1 is not taken by the direct kernel.
         check(ActLayout::Nhwc, (2, 3, 9, 9), 5, 3, 2, true, false, 7);
@@ -1510,6 +1871,113 @@ mod tests {
         assert!(conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, ConvSpec::new(1)).is_err());
         let w = Tensor::zeros((16, 3, 5, 5), DType::F32, dev).unwrap();
         assert!(conv2d_nhwc(&x, ActLayout::Nhwc, &w, None, ConvSpec::new(1)).is_err());
+    }
+
+    /// Per-path rates of the kernel on the encoders' layer shapes (a minibatch of 256 × 3
+    /// groups), on the calling thread's pool:
+    /// `cargo test --release -p docir-policy kernel_path_rates -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing, not a check"]
+    fn kernel_path_rates() {
+        use std::time::Instant;
+        // As the training binaries: blocks reused, not mapped afresh.
+        crate::allocator::tune_allocator();
+        let n: usize = std::env::var("KERNEL_RATES_N").map_or(768, |v| v.parse().unwrap());
+        // (c, h, o, k, stride, input layout)
+        let layers = [
+            ("compact0", 4, 64, 16, 4, 4, ActLayout::Nchw),
+            ("compact1", 16, 16, 32, 3, 2, ActLayout::Nhwc),
+            ("compact2", 32, 7, 32, 3, 1, ActLayout::Nhwc),
+            ("nature0", 4, 64, 32, 8, 4, ActLayout::Nchw),
+            ("nature1", 32, 15, 64, 4, 2, ActLayout::Nhwc),
+            ("nature2", 64, 6, 64, 3, 1, ActLayout::Nhwc),
+        ];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let only = std::env::var("KERNEL_RATES_ONLY").unwrap_or_default();
+        for (name, c, h, o, k, stride, layout) in layers {
+            if !name.starts_with(only.as_str()) {
+                continue;
+            }
+            let dims = match layout {
+                ActLayout::Nchw => [n, c, h, h],
+                ActLayout::Nhwc => [n, h, h, c],
+            };
+            let plan = Plan::new(
+                &dims,
+                layout,
+                &[o, c, k, k],
+                ConvSpec {
+                    input_grad: layout == ActLayout::Nhwc,
+                    ..ConvSpec::new(stride)
+                },
+                Avx512::detect(),
+            )
+            .unwrap();
+            let mut plan = plan;
+            if std::env::var_os("KERNEL_RATES_GENERAL").is_some() {
+                plan.patch = false;
+            }
+            let g = plan.g;
+            let x = rand_vec(n * c * h * h, &mut rng);
+            let w = rand_vec(o * c * k * k, &mut rng);
+            let b = rand_vec(o, &mut rng);
+            let gm = rand_vec(n * g.p() * o, &mut rng);
+            let gflop = 2.0 * (n * g.p() * o * g.k()) as f64 / 1e9;
+            let reps = (768 / n).max(1);
+            let time = |f: &mut dyn FnMut()| {
+                f();
+                let mut t = Vec::new();
+                for _ in 0..15 {
+                    let t0 = Instant::now();
+                    for _ in 0..reps {
+                        f();
+                    }
+                    t.push(t0.elapsed().as_secs_f64() / reps as f64);
+                }
+                // The fastest: the machine is shared, and slower runs are other work.
+                t.sort_by(f64::total_cmp);
+                t[0]
+            };
+            let nhwc = layout == ActLayout::Nhwc;
+            // The images' layer reads u8 images, as in training (f32 images this size stream
+            // from memory).
+            let bytes: Vec<u8> = x.iter().map(|v| (v.abs() * 255.0) as u8).collect();
+            let src = if nhwc {
+                Src::F32(&x)
+            } else {
+                Src::U8 {
+                    data: &bytes,
+                    scale: 1.0 / 255.0,
+                    views: 1,
+                    view: 0,
+                    groups: 1,
+                }
+            };
+            let tf = time(&mut || {
+                core::hint::black_box(plan.forward_src(src, &w, &b, true));
+            });
+            let tw = time(&mut || {
+                core::hint::black_box(plan.backward_src(src, &w, &gm, false));
+            });
+            let td = if nhwc {
+                time(&mut || {
+                    core::hint::black_box(plan.backward(&x, &w, &gm, true));
+                })
+            } else {
+                f64::NAN
+            };
+            println!(
+                "{name}: fwd {:.2} ms ({:.0} GFLOP/s), dW {:.2} ms ({:.0}), dW+dX {:.2} ms ({:.0}; \
+                 dX alone {:.0})",
+                tf * 1e3,
+                gflop / tf,
+                tw * 1e3,
+                gflop / tw,
+                td * 1e3,
+                2.0 * gflop / td,
+                gflop / (td - tw)
+            );
+        }
     }
 
     proptest! {
