@@ -12,6 +12,7 @@ back); the figure is the median over the runs of each run's mean ms per call, as
 Rust example. Prints a table, and a JSON object as the last line.
 
 Usage: python scripts/bench_vit_torch.py [--threads 2] [--secs 1.5] [--reps 3] [--sizes 224 112]
+       [--bf16] [--backward N [--train-batch 8]]
 Needs: numpy, torch (CPU is enough).
 """
 import argparse
@@ -87,6 +88,39 @@ def time_shape(m, x, secs, reps):
     return statistics.median(runs)
 
 
+def backward(m, a):
+    n = min(a.backward, len(m.blocks))
+    first = len(m.blocks) - n
+    trained = [p for b in m.blocks[first:] for p in b.parameters()] + list(m.norm.parameters())
+    for p in m.parameters():
+        p.requires_grad_(False)
+    for p in trained:
+        p.requires_grad_(True)
+    rows = []
+    print("| input | batch | blocks trained | torch ms / step (forward + backward) |")
+    print("| --- | --- | --- | --- |")
+    for s in a.sizes:
+        x = torch.randn(a.train_batch, 3, s, s)
+        with torch.no_grad():
+            b, _, h, w = x.shape
+            t = m.patch_embed(x).flatten(2).transpose(1, 2)
+            t = torch.cat([m.cls_token.expand(b, -1, -1), t], 1) + m.pos(h // m.patch, w // m.patch)
+            tok = m.blocks[:first](t)
+
+        def step():
+            for p in trained:
+                p.grad = None
+            out = m.norm(m.blocks[first:](tok))[:, 1:]
+            out.square().mean().backward()
+
+        ms = time_shape(lambda _x: step(), None, a.secs, a.reps)
+        print(f"| {s}² | {a.train_batch} | {n} | {ms:.1f} |", flush=True)
+        rows.append({"size": s, "batch": a.train_batch, "blocks": n, "ms_per_step": round(ms, 1)})
+    print(json.dumps({"impl": "torch", "bench": "backward", "torch": torch.__version__,
+                      "model": "vits14", "threads": a.threads, "secs": a.secs, "reps": a.reps,
+                      "results": rows}))
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--threads", type=int, default=2)
@@ -96,10 +130,17 @@ def main():
     p.add_argument("--bf16", action="store_true",
                    help="also time under torch.autocast('cpu', torch.bfloat16): oneDNN's bf16 "
                         "products (AMX where the CPU has it), as candle's --bf16")
+    p.add_argument("--backward", type=int, default=0,
+                   help="instead time a fine-tuning step of the last N blocks + final norm "
+                        "(forward and backward of a mean-square loss; earlier blocks cached), "
+                        "as bench_vit --backward N")
+    p.add_argument("--train-batch", type=int, default=8)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     m = ViT().eval()
+    if a.backward > 0:
+        return backward(m, a)
     rows = []
     print("| input | batch | torch ms | torch ms (bf16 autocast) |")
     print("| --- | --- | --- | --- |")

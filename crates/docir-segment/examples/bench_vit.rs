@@ -27,6 +27,13 @@
 //! ones; p50 / p99 / max wall ms per step and the mean CPU ms of all threads per step (on a
 //! loaded machine wall time includes waiting for a core), and a JSON object as the last line.
 //!
+//! `--backward N` instead times a fine-tuning step's backbone part as `segment finetune
+//! --train last:N` runs it: the first blocks once, without gradient (their output is
+//! cached in training), then per step the last N blocks and the final norm forward with
+//! their parameters as variables, a loss (mean square of the normalised tokens) and its
+//! backward; batch `--train-batch` (8), at each `--sizes`; as `scripts/bench_vit_torch.py
+//! --backward N` does in PyTorch.
+//!
 //! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles
 //! (`Segmenter::set_bf16_products`; only where the CPU has AMX-BF16): the forward table gets
 //! its ms per call, and `--both-views` a `vits14_bf16` segmenter and the share of pixels whose
@@ -49,6 +56,8 @@ struct Args {
     steps: usize,
     frame: usize,
     bf16: bool,
+    backward: usize,
+    train_batch: usize,
 }
 
 fn parse() -> Result<Args> {
@@ -61,6 +70,8 @@ fn parse() -> Result<Args> {
         steps: 400,
         frame: 64,
         bf16: false,
+        backward: 0,
+        train_batch: 8,
     };
     let mut it = std::env::args().skip(1);
     let bad = |m: String| SegmentError::InvalidConfig(m);
@@ -78,6 +89,16 @@ fn parse() -> Result<Args> {
             "--reference" => a.reference = true,
             "--both-views" => a.both_views = true,
             "--bf16" => a.bf16 = true,
+            "--backward" => {
+                a.backward = val()?
+                    .parse()
+                    .map_err(|e| bad(format!("--backward: {e}")))?
+            }
+            "--train-batch" => {
+                a.train_batch = val()?
+                    .parse()
+                    .map_err(|e| bad(format!("--train-batch: {e}")))?
+            }
             "--steps" => a.steps = val()?.parse().map_err(|e| bad(format!("--steps: {e}")))?,
             "--frame" => a.frame = val()?.parse().map_err(|e| bad(format!("--frame: {e}")))?,
             _ => return Err(bad(format!("unknown argument {k}"))),
@@ -305,10 +326,97 @@ fn both_views(a: &Args) -> Result<()> {
     Ok(())
 }
 
+/// The fine-tuning backward of the last `a.backward` blocks (see the module docs).
+fn backward(a: &Args) -> Result<()> {
+    let dev = Device::Cpu;
+    let cfg = VitConfig::vit_small_14();
+    let n = a.backward.min(cfg.depth);
+    let first = cfg.depth - n;
+    let mut params = weights::init_params(&weights::backbone_specs(&cfg), 0, &dev)?;
+    let trained = |name: &str| {
+        name == "norm.weight"
+            || name == "norm.bias"
+            || name
+                .strip_prefix("blocks.")
+                .and_then(|r| r.split('.').next())
+                .and_then(|i| i.parse::<usize>().ok())
+                .is_some_and(|i| i >= first)
+    };
+    let mut vars = Vec::new();
+    for (name, t) in params.iter_mut() {
+        if trained(name) {
+            let v = candle_core::Var::from_tensor(t)?;
+            *t = v.as_tensor().clone();
+            vars.push(v);
+        }
+    }
+    let vit = Vit::new(&cfg, &params)?;
+    let threads = candle_core::utils::get_num_threads();
+    let mut rows = Vec::new();
+    println!("| input | batch | blocks trained | candle ms / step (forward + backward) |");
+    println!("| --- | --- | --- | --- |");
+    for &s in &a.sizes {
+        let b = a.train_batch;
+        let x = Tensor::randn(0f32, 1f32, (b, 3, s, s), &dev)?;
+        let (tok, _) = vit.run_blocks(&vit.embed(&x)?.detach(), 0, first, &[])?;
+        let tok = tok.detach();
+        let step = || -> Result<()> {
+            let (out, _) = vit.run_blocks(&tok, first, cfg.depth, &[])?;
+            let p = cfg.patch_size;
+            let loss = vit.to_grid(&out, s / p, s / p)?.sqr()?.mean_all()?;
+            let grads = loss.backward()?;
+            // Every trained tensor got its gradient (else the step timed less than it says).
+            if vars.iter().any(|v| grads.get(v.as_tensor()).is_none()) {
+                return Err(SegmentError::InvalidConfig(
+                    "a trained tensor has no gradient".into(),
+                ));
+            }
+            Ok(())
+        };
+        for _ in 0..2 {
+            step()?;
+        }
+        let mut runs = Vec::new();
+        for _ in 0..a.reps.max(1) {
+            let t = Instant::now();
+            let mut k = 0usize;
+            while k == 0 || t.elapsed().as_secs_f64() < a.secs {
+                step()?;
+                k += 1;
+            }
+            runs.push(t.elapsed().as_secs_f64() * 1e3 / k as f64);
+        }
+        let ms = median(runs);
+        println!("| {s}² | {b} | {n} | {ms:.1} |");
+        rows.push(serde_json::json!({
+            "size": s,
+            "batch": b,
+            "blocks": n,
+            "ms_per_step": (ms * 10.0).round() / 10.0,
+        }));
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "impl": "candle",
+            "bench": "backward",
+            "model": "vits14",
+            "threads": threads,
+            "secs": a.secs,
+            "reps": a.reps,
+            "results": rows,
+        })
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let a = parse()?;
     if a.both_views {
         return both_views(&a);
+    }
+    if a.backward > 0 {
+        return backward(&a);
     }
     let dev = Device::Cpu;
     let cfg = VitConfig::vit_small_14();
