@@ -216,118 +216,6 @@ mod avx512 {
         }
     }
 
-    /// `dw[o·K + t] += Σ_p G[p·16 + o] · x_t(p)` over the `nb` NCHW images of `xb` and their
-    /// output gradients `gb` (`[nb·P, 16]`), for the layer of [`patch_forward`].
-    ///
-    /// A vector holds 16 consecutive inputs of one window row: four positions × their four
-    /// `kx` taps, contiguous in the image, so no input is rearranged. The gradient, transposed
-    /// once per image (`Gᵀ[o, p]`), is spread to match (each position's value over its four
-    /// lanes, one permute), and a tile of 4 channels × 4 window rows `(c, ky)` accumulates
-    /// over every position of the block; at the end the four positions' lanes are summed per
-    /// `kx`. The positions are summed in four interleaved partial sums, so the result
-    /// differs from the general kernel's by float rounding.
-    pub(super) fn patch_weight_grad(
-        _cpu: super::Avx512,
-        xb: &[f32],
-        nb: usize,
-        gb: &[f32],
-        g: &Geom,
-        dw: &mut [f32],
-    ) {
-        #[target_feature(enable = "avx512f")]
-        #[allow(clippy::needless_range_loop)]
-        fn run(xb: &[f32], nb: usize, gb: &[f32], g: &Geom, dw: &mut [f32]) {
-            let (c, h, wd, oh, ow) = (g.c, g.h, g.w, g.oh, g.ow);
-            let (k, p, img) = (c * 16, oh * ow, c * h * wd);
-            assert!(g.o == LANES && g.kh == 4 && g.kw == 4 && g.stride == 4);
-            assert!(ow.is_multiple_of(LANES) && 4 * oh <= h && 4 * ow <= wd);
-            assert!(xb.len() >= nb * img && gb.len() >= nb * p * LANES && dw.len() >= LANES * k);
-            // Gᵀ per image: gt[(i·16 + o)·P + p] = G[(i·P + p)·16 + o].
-            let mut gt = vec![0f32; nb * LANES * p];
-            let (gp, tp) = (gb.as_ptr(), gt.as_mut_ptr());
-            for i in 0..nb {
-                for p0 in (0..p).step_by(LANES) {
-                    // SAFETY: p0 + 16 ≤ P (P = OH·OW, OW a multiple of 16), so the 16 rows
-                    // (i·P + p0 + j)·16 .. + 16 lie in gb, and (i·16 + o)·P + p0 + 16 ≤
-                    // nb·16·P = gt.len().
-                    unsafe {
-                        let mut r: [__m512; 16] = core::array::from_fn(|j| {
-                            _mm512_loadu_ps(gp.add((i * p + p0 + j) * LANES))
-                        });
-                        transpose16(&mut r);
-                        for (o, v) in r.iter().enumerate() {
-                            _mm512_storeu_ps(tp.add((i * LANES + o) * p + p0), *v);
-                        }
-                    }
-                }
-            }
-            // For quad q of a 16-position vector, lane l takes position 4q + l/4.
-            let spread: [__m512i; 4] = core::array::from_fn(|q| {
-                let v: [i32; 16] = core::array::from_fn(|l| (4 * q + l / 4) as i32);
-                // SAFETY: 16 i32s are 64 bytes; unaligned loads are allowed.
-                unsafe { _mm512_loadu_si512(v.as_ptr().cast()) }
-            });
-            let xp = xb.as_ptr();
-            let tp = gt.as_ptr();
-            let runs = 4 * c;
-            for og in (0..LANES).step_by(4) {
-                for rg in (0..runs).step_by(4) {
-                    let mut acc = [[_mm512_setzero_ps(); 4]; 4];
-                    // Row offsets (in an image) of the tile's four window rows at oy = 0.
-                    let rows: [usize; 4] = core::array::from_fn(|b| {
-                        let (ci, ky) = ((rg + b) / 4, (rg + b) % 4);
-                        (ci * h + ky) * wd
-                    });
-                    for i in 0..nb {
-                        for oy in 0..oh {
-                            for ox0 in (0..ow).step_by(LANES) {
-                                let pp = oy * ow + ox0;
-                                // SAFETY: (i·16 + og + a)·P + pp + 16 ≤ nb·16·P (pp + 16 ≤ P).
-                                let gv: [__m512; 4] = core::array::from_fn(|a| unsafe {
-                                    _mm512_loadu_ps(tp.add((i * LANES + og + a) * p + pp))
-                                });
-                                let base = i * img + 4 * oy * wd + 4 * ox0;
-                                for q in 0..4 {
-                                    let gq: [__m512; 4] = core::array::from_fn(|a| {
-                                        _mm512_permutexvar_ps(spread[q], gv[a])
-                                    });
-                                    for b in 0..4 {
-                                        // SAFETY: row (ci, 4oy + ky) of image i, from column
-                                        // 4·ox0 + 16q, 16 floats: 4·ox0 + 64 ≤ 4·OW ≤ W.
-                                        let x = unsafe {
-                                            _mm512_loadu_ps(xp.add(base + rows[b] + 16 * q))
-                                        };
-                                        for a in 0..4 {
-                                            acc[a][b] = _mm512_fmadd_ps(gq[a], x, acc[a][b]);
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                    for a in 0..4 {
-                        for b in 0..4 {
-                            let v = acc[a][b];
-                            let v = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0x4E>(v, v));
-                            let v = _mm512_add_ps(v, _mm512_shuffle_f32x4::<0xB1>(v, v));
-                            let at = (og + a) * k + (rg + b) * 4;
-                            // SAFETY: at + 4 ≤ 16·K ≤ dw.len().
-                            unsafe {
-                                let d = dw.as_mut_ptr().add(at);
-                                _mm_storeu_ps(
-                                    d,
-                                    _mm_add_ps(_mm_loadu_ps(d), _mm512_castps512_ps128(v)),
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
-        unsafe { run(xb, nb, gb, g, dw) }
-    }
-
     /// One NCHW image `xi` through a layer with kernel = stride = 4 and 16 output channels
     /// (`w` OIHW, `K = C·16` taps in `(c, ky, kx)` order), output channels-last:
     /// `out[(oy·OW + ox)·16 + o] = act(Σ_t w[o·K + t] · x_t(oy, ox) + bias[o])`.
@@ -718,7 +606,7 @@ struct Plan {
     corners: Vec<usize>,
     /// [`Plan::k_order`].
     k_order: Vec<usize>,
-    /// The fused kernel of an image layer with 16 output channels (see [`Plan::patch`]).
+    /// The fused forward of an image layer with 16 output channels (see [`Plan::patch`]).
     patch: bool,
     fast: Option<Avx512>,
 }
@@ -834,12 +722,14 @@ impl Plan {
             .collect()
     }
 
-    /// Whether the layer takes [`avx512::patch_forward`] (the same sums as the general kernel,
-    /// bit for bit) and [`avx512::patch_weight_grad`] (another order): on AVX-512 CPUs, an NCHW input
-    /// (the images) with kernel = stride = 4, 16 output channels and whole 16-position rows
-    /// of output (the compact encoder's first layer at 64² or 128²). With the output channels
-    /// as the general kernel's vectors (one vector) every multiply-add there needs its own
-    /// broadcast input value, and that layer ran at a quarter of the FMA peak.
+    /// Whether the forward takes [`avx512::patch_forward`] (the same sums as the general
+    /// kernel, bit for bit): on AVX-512 CPUs, an NCHW input (the images) with kernel = stride
+    /// = 4, 16 output channels and whole 16-position rows of output (the compact encoder's
+    /// first layer at 64² or 128²). With the output channels as the general kernel's vectors
+    /// (one vector) every multiply-add there needs its own broadcast input value, and that
+    /// layer ran at a quarter of the FMA peak. (Its weight gradient stays on the general
+    /// kernel: a vectors-over-positions version, summing in another order, was only ~3 %
+    /// faster, the pass being bound by reading the images and gradients.)
     fn patch(g: &Geom, input: ActLayout, spec: ConvSpec, fast: Option<Avx512>) -> bool {
         fast.is_some()
             && input == ActLayout::Nchw
@@ -958,20 +848,9 @@ impl Plan {
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
-            // The fused first layer's weight gradient, `[O, K]` (its own summation order).
-            #[cfg(target_arch = "x86_64")]
-            let fused = match (self.patch, self.fast) {
-                (true, Some(cpu)) => {
-                    avx512::patch_weight_grad(cpu, xb, nb, gb, g, &mut dwp);
-                    true
-                }
-                _ => false,
-            };
-            #[cfg(not(target_arch = "x86_64"))]
-            let fused = false;
             // Every tile of taps streams the positions' inputs and gradients: a few hundred
             // positions at a time keep both in L2.
-            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate().filter(|_| !fused) {
+            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
                 let p0 = pi * DW_POSITIONS;
                 tiles(
                     xb,
@@ -1031,10 +910,6 @@ impl Plan {
         for (pw, pb) in &partials {
             dwp.iter_mut().zip(pw).for_each(|(x, y)| *x += y);
             db.iter_mut().zip(pb).for_each(|(x, y)| *x += y);
-        }
-        if self.patch && self.fast.is_some() {
-            // Already `[O, K]`, in the OIHW order (NCHW taps are in that order).
-            return (dx, dwp, db);
         }
         let mut dw = vec![0f32; o * k];
         for (ki, &kk) in self.k_order.iter().enumerate() {
@@ -1671,20 +1546,6 @@ mod tests {
                 assert!(y.iter().zip(&z).all(|(a, b)| a.to_bits() == b.to_bits()));
                 assert!(y.iter().any(|&v| v != 0.0));
             }
-            // The weight gradient sums in another order: equal up to rounding.
-            let gm = rand_vec(n * plan.g.p() * 16, &mut rng);
-            let (_, dw, db) = plan.backward(&x, &w, &gm, false);
-            let (_, dw_ref, db_ref) = general.backward(&x, &w, &gm, false);
-            let scale = dw_ref.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let err = dw
-                .iter()
-                .zip(&dw_ref)
-                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-            assert!(
-                err <= 1e-5 * scale,
-                "weight gradient differs: {err} of {scale}"
-            );
-            assert_eq!(db, db_ref);
         }
     }
 
