@@ -234,6 +234,9 @@ fn median_ms(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<()> {
+    // Training makes large tensors afresh every step: keep glibc from unmapping and faulting
+    // them in again (the fine-tuning backward: 230 -> 204 ms a step, docs/BENCHMARKS.md).
+    docir_policy::tune_allocator();
     let args = Args::parse();
     if let Some(t) = args.threads {
         // Before candle or rayon start any thread pool.
