@@ -94,7 +94,11 @@ fn bf16(x: f32) -> u16 {
     let b = x.to_bits();
     let rounded = b.wrapping_add(0x7FFF + ((b >> 16) & 1)) >> 16;
     let nan = (b >> 16) | 0x40;
-    (if b & 0x7FFF_FFFF > 0x7F80_0000 { nan } else { rounded }) as u16
+    (if b & 0x7FFF_FFFF > 0x7F80_0000 {
+        nan
+    } else {
+        rounded
+    }) as u16
 }
 
 impl PackedBf16 {
