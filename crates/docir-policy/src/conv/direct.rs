@@ -50,7 +50,34 @@ enum Src<'a> {
     },
 }
 
+/// One image of a [`Src`], as stored.
+#[derive(Clone, Copy)]
+enum Image<'a> {
+    F32(&'a [f32]),
+    /// The bytes and the scale they are multiplied by.
+    U8(&'a [u8], f32),
+}
+
 impl<'a> Src<'a> {
+    /// Image `i` (of `img` values) in place.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    fn image(&self, i: usize, img: usize) -> Image<'a> {
+        match *self {
+            Src::F32(x) => Image::F32(&x[i * img..(i + 1) * img]),
+            Src::U8 {
+                data,
+                scale,
+                views,
+                view,
+                groups,
+            } => {
+                let (n, g) = (i / groups, i % groups);
+                let off = ((n * views + view) * groups + g) * img;
+                Image::U8(&data[off..off + img], scale)
+            }
+        }
+    }
+
     /// Images `i0..i0 + nb` (of `img` values each), contiguous.
     fn block(&self, i0: usize, nb: usize, img: usize) -> alloc::borrow::Cow<'a, [f32]> {
         match *self {
@@ -228,7 +255,7 @@ mod avx512 {
     /// the bias, then ReLU), so the result is the same bit for bit.
     pub(super) fn patch_forward(
         _cpu: super::Avx512,
-        xi: &[f32],
+        xi: super::Image<'_>,
         g: &Geom,
         w: &[f32],
         bias: &[f32],
@@ -236,9 +263,11 @@ mod avx512 {
         out: &mut [MaybeUninit<f32>],
     ) {
         #[target_feature(enable = "avx512f")]
-        #[allow(clippy::needless_range_loop)]
-        fn run(
-            xi: &[f32],
+        #[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+        fn run<const U8: bool>(
+            xf: &[f32],
+            xu: &[u8],
+            scale: f32,
             g: &Geom,
             w: &[f32],
             bias: &[f32],
@@ -249,7 +278,8 @@ mod avx512 {
             let k = c * 16;
             assert!(g.o == LANES && g.kh == 4 && g.kw == 4 && g.stride == 4);
             assert!(ow.is_multiple_of(LANES) && 4 * oh <= h && 4 * ow <= wd);
-            assert!(xi.len() >= c * h * wd && w.len() >= LANES * k && bias.len() >= LANES);
+            let img_len = if U8 { xu.len() } else { xf.len() };
+            assert!(img_len >= c * h * wd && w.len() >= LANES * k && bias.len() >= LANES);
             assert!(out.len() >= oh * ow * LANES);
             // For kx, lane j picks element 4(j mod 8) + kx of the 32 in (lo, hi).
             let idx: [__m512i; 4] = core::array::from_fn(|kx| {
@@ -260,24 +290,27 @@ mod avx512 {
             // SAFETY: bias has 16 floats (asserted).
             let bv = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
             let zero = _mm512_setzero_ps();
-            let (xp, wp, op) = (xi.as_ptr(), w.as_ptr(), out.as_mut_ptr().cast::<f32>());
+            let sv = _mm512_set1_ps(scale);
+            let (xp, up) = (xf.as_ptr(), xu.as_ptr());
+            let (wp, op) = (w.as_ptr(), out.as_mut_ptr().cast::<f32>());
             for oy in 0..oh {
                 for ox0 in (0..ow).step_by(LANES) {
                     let mut acc = [zero; 16];
                     for ci in 0..c {
                         for ky in 0..4 {
                             let row = (ci * h + 4 * oy + ky) * wd + 4 * ox0;
-                            // SAFETY: 4·ox0 + 64 ≤ 4·OW ≤ W, so the 64 floats from `row` lie
-                            // in image row (ci, 4oy + ky), inside xi (asserted extents).
-                            let z = unsafe {
-                                let p = xp.add(row);
-                                [
-                                    _mm512_loadu_ps(p),
-                                    _mm512_loadu_ps(p.add(16)),
-                                    _mm512_loadu_ps(p.add(32)),
-                                    _mm512_loadu_ps(p.add(48)),
-                                ]
-                            };
+                            // SAFETY: 4·ox0 + 64 ≤ 4·OW ≤ W, so the 64 values from `row` lie
+                            // in image row (ci, 4oy + ky), inside the image (asserted extents).
+                            let z: [__m512; 4] = core::array::from_fn(|q| unsafe {
+                                if U8 {
+                                    // x · scale exactly as `f32::from(x) * scale`.
+                                    let b = _mm_loadu_si128(up.add(row + 16 * q).cast());
+                                    let v = _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(b));
+                                    _mm512_mul_ps(v, sv)
+                                } else {
+                                    _mm512_loadu_ps(xp.add(row + 16 * q))
+                                }
+                            });
                             for kx in 0..4 {
                                 let lo = _mm512_permutex2var_ps(z[0], idx[kx], z[1]);
                                 let hi = _mm512_permutex2var_ps(z[2], idx[kx], z[3]);
@@ -306,7 +339,12 @@ mod avx512 {
             }
         }
         // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
-        unsafe { run(xi, g, w, bias, relu, out) }
+        unsafe {
+            match xi {
+                super::Image::F32(x) => run::<false>(x, &[], 0.0, g, w, bias, relu, out),
+                super::Image::U8(x, scale) => run::<true>(&[], x, scale, g, w, bias, relu, out),
+            }
+        }
     }
 
     /// `acc[r][v] = Σ_t a[rows[r] + steps[t]] · b[t·b_stride + 16v .. +16]`, then for the
@@ -760,17 +798,18 @@ impl Plan {
         let block = |bi: usize, out_b: OutBuf<'_>| {
             let nb = out_b.len / (p * o);
             let i0 = bi * bsz;
-            let xb = x.block(i0, nb, g.img());
-            let xb: &[f32] = &xb;
             #[cfg(target_arch = "x86_64")]
             if let (true, Some(cpu)) = (self.patch, self.fast) {
+                // Images read in place (u8 converted in the kernel, no f32 block).
                 let mut out_b = out_b;
                 let out = out_b.as_uninit();
-                for (xi, oi) in xb.chunks_exact(g.img()).zip(out.chunks_exact_mut(p * o)) {
-                    avx512::patch_forward(cpu, xi, g, w, bias, relu, oi);
+                for (i, oi) in out.chunks_exact_mut(p * o).enumerate() {
+                    avx512::patch_forward(cpu, x.image(i0 + i, g.img()), g, w, bias, relu, oi);
                 }
                 return;
             }
+            let xb = x.block(i0, nb, g.img());
+            let xb: &[f32] = &xb;
             let rows_a = self.corners_of(nb);
             let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
             tiles(
@@ -816,15 +855,19 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-        self.backward_src(Src::F32(x), w, gm, input_grad)
+        self.backward_src(Src::F32(x), w, gm, input_grad, None)
     }
 
+    /// [`Plan::backward`] on any source; with `dx_mask`, the input gradient is zeroed where
+    /// `dx_mask` (the previous layer's ReLU output, the input) is not positive, block by
+    /// block while the block is in cache (the same values as masking afterwards).
     fn backward_src(
         &self,
         x: Src<'_>,
         w: &[f32],
         gm: &[f32],
         input_grad: bool,
+        dx_mask: Option<&[f32]>,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
@@ -897,7 +940,16 @@ impl Plan {
             Some(dx) => dx
                 .par_chunks_mut(bsz * g.img())
                 .enumerate()
-                .map(|(bi, dxb)| work(bi, Some(dxb)))
+                .map(|(bi, dxb)| {
+                    let r = work(bi, Some(&mut *dxb));
+                    if let Some(y) = dx_mask {
+                        let y = &y[bi * bsz * g.img()..][..dxb.len()];
+                        for (d, yi) in dxb.iter_mut().zip(y) {
+                            *d = if *yi > 0.0 { *d } else { 0.0 };
+                        }
+                    }
+                    r
+                })
                 .collect(),
             None => (0..n_blocks)
                 .into_par_iter()
@@ -1364,20 +1416,25 @@ impl CustomOp3 for ConvStack {
         let x = self.source(xs, xl)?;
         let w = cpu_f32(ws, wl, "weights")?;
         let y_last = cpu_f32(rs, rl, "output")?;
-        let mut g = cpu_f32(gs, gl, "output gradient")?.to_vec();
+        // The output gradient with the fused ReLU's mask applied: the last layer's while
+        // copied, the others' inside the next layer's input-gradient pass (`dx_mask`).
+        let g_last = cpu_f32(gs, gl, "output gradient")?;
+        let mut g: Vec<f32> = if self.relu[last] {
+            g_last
+                .iter()
+                .zip(y_last)
+                .map(|(gi, yi)| if *yi > 0.0 { *gi } else { 0.0 })
+                .collect()
+        } else {
+            g_last.to_vec()
+        };
         let mut dws: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
         let mut dbs: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
         for l in (0..=last).rev() {
-            let y: &[f32] = if l == last { y_last } else { &saved[l] };
-            // The output gradient with the fused ReLU's mask applied.
-            if self.relu[l] {
-                for (gi, yi) in g.iter_mut().zip(y) {
-                    *gi = if *yi > 0.0 { *gi } else { 0.0 };
-                }
-            }
             let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
+            let mask = (l > 0 && self.relu[l - 1]).then(|| saved[l - 1].as_slice());
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
-            let (dx, dwl, dbl) = self.plans[l].backward_src(input, wl, &g, l > 0);
+            let (dx, dwl, dbl) = self.plans[l].backward_src(input, wl, &g, l > 0, mask);
             dws[l] = dwl;
             dbs[l] = dbl;
             if let Some(dx) = dx {
@@ -1818,7 +1875,7 @@ mod tests {
                 core::hint::black_box(plan.forward_src(src, &w, &b, true));
             });
             let tw = time(&mut || {
-                core::hint::black_box(plan.backward_src(src, &w, &gm, false));
+                core::hint::black_box(plan.backward_src(src, &w, &gm, false, None));
             });
             let td = if nhwc {
                 time(&mut || {
