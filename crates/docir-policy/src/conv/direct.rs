@@ -528,6 +528,16 @@ fn tiles(
             ..epi
         };
         match vg {
+            // A few rows that 10 does not divide but 8 does (the first layer's 64 taps in its
+            // weight gradient): tiles of 8, none repeated.
+            1 if rows_a.len() <= 128
+                && rows_a.len().is_multiple_of(8)
+                && !rows_a.len().is_multiple_of(10) =>
+            {
+                group::<8, 1>(
+                    a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
+                )
+            }
             1 => group::<{ tile_rows(1) }, 1>(
                 a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
             ),
