@@ -674,3 +674,45 @@ fn true_masks_find_the_target_the_scene_names_and_refuse_others() {
         );
     }
 }
+
+#[test]
+fn an_ocr_policy_takes_the_objects_in_view_as_its_slots() {
+    // Trained with 3 objects (3 OCR slots); the segmenter knows 6 object classes.
+    let obs_spec = ObsSpec::new(Method::Ocr, SIZE, SIZE, 3);
+    let cfg = PolicyConfig {
+        hidden: vec![32],
+        proprio_hidden: 16,
+        ..PolicyConfig::new(obs_spec)
+    };
+    let mut controller = Controller::new(ActorCritic::new(cfg, &Device::Cpu, 3).unwrap()).unwrap();
+    let objects: Vec<u16> = (10..16).collect();
+    let id_map = IdMap::from_parts(&[0], &[1], &[2], &objects).unwrap();
+    let mut base = docir::sim::View::zeros(SIZE, SIZE);
+    let mut wrist = docir::sim::View::zeros(SIZE, SIZE);
+    // Object 1 (id 11): 40 px; object 3 (id 13): 30 px; object 4 (id 14): 2 stray px; the
+    // target, object 5 (id 15), only 1 px in the wrist view.
+    base.seg[..40].fill(11);
+    base.seg[100..130].fill(13);
+    base.seg[200..202].fill(14);
+    wrist.seg[7] = 15;
+    let obs =
+        docir::sim::Observation::measured(base, wrist, docir::sim::Proprio::default(), 5, id_map);
+    let reduced = controller.ocr_observation(&obs).unwrap().unwrap();
+    // The two largest besides the target, and the target, in the id map's order.
+    assert_eq!(reduced.id_map.objects(), &[11, 13, 15]);
+    assert_eq!(reduced.target, 2);
+    assert_eq!(reduced.interest, vec![2]);
+    // The stray pixels of the object left out are background now.
+    assert_eq!(&reduced.base.seg[200..202], &[0, 0]);
+    assert_eq!(&reduced.base.seg[..40], &[11; 40][..]);
+    // The policy acts on it (the full map would be refused by the OCR grouping).
+    let mut timing = docir::deploy::StepTiming::default();
+    let a = controller.act(&obs, &mut timing).unwrap();
+    assert!(a.delta.iter().all(|v| v.is_finite()));
+    // A map that fits is left alone; DOCIR never reduces.
+    let mut small = obs.clone();
+    small.id_map = IdMap::from_parts(&[0], &[1], &[2], &[11, 13, 15]).unwrap();
+    small.target = 2;
+    assert!(controller.ocr_observation(&small).unwrap().is_none());
+    assert!(tiny_controller(6).ocr_observation(&obs).unwrap().is_none());
+}
