@@ -250,7 +250,14 @@ fn slurm(spec_path: &Path, dir: Option<PathBuf>, submit: bool) -> Result<()> {
 }
 
 fn status(spec_path: &Path) -> Result<()> {
+    use std::io::Write;
     let spec = GridSpec::load(spec_path)?;
+    let mut out = std::io::stdout().lock();
+    // `grid status | head` closes the pipe early: stop quietly rather than panic in println!.
+    let mut line = |text: String| match writeln!(out, "{text}") {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => std::process::exit(0),
+        r => r,
+    };
     let (mut done, mut partial, mut pending) = (0, 0, 0);
     for k in spec.runs() {
         let s = run_state(&spec, &k);
@@ -271,16 +278,18 @@ fn status(spec_path: &Path) -> Result<()> {
                 "pending".to_string()
             }
         };
-        println!("{:<40} {text}", k.to_string());
+        line(format!("{:<40} {text}", k.to_string()))?;
     }
     for j in spec.stage_jobs(Stage::Bank) {
-        println!(
+        line(format!(
             "{:<40} {}",
             j.to_string(),
             if spec.is_done(&j) { "done" } else { "pending" }
-        );
+        ))?;
     }
-    println!("{{\"done\": {done}, \"partial\": {partial}, \"pending\": {pending}}}");
+    line(format!(
+        "{{\"done\": {done}, \"partial\": {partial}, \"pending\": {pending}}}"
+    ))?;
     Ok(())
 }
 
