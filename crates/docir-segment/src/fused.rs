@@ -633,15 +633,7 @@ pub(crate) fn conv3x3(
     let m = b * ph * pw;
     // The taps of the last padded position reach 2·pw + 2 pixels past it.
     let mut padded = vec![0f32; (m + 2 * pw + 2) * cin];
-    let mut c0 = 0;
-    for &(data, c) in parts {
-        for (i, px) in data.chunks_exact(c).enumerate() {
-            let (bi, y, x) = (i / (h * w), i / w % h, i % w);
-            let q = ((bi * ph + y + 1) * pw + x + 1) * cin + c0;
-            padded[q..q + c].copy_from_slice(px);
-        }
-        c0 += c;
-    }
+    pad_parts(&mut padded, parts, (b, h, w), |d, s| d.copy_from_slice(s));
     // [ky][kx][in][out], so the rows of kernel row ky are one contiguous (3·cin × out) block.
     let mut wt = vec![0f32; 9 * cin * out];
     for o in 0..out {
@@ -679,7 +671,38 @@ pub(crate) fn conv3x3(
             parallelism(),
         )?;
     }
-    for (i, d) in dst.chunks_exact_mut(out).enumerate() {
+    unpad_out(dst, &acc, (b, h, w), relu);
+    Ok(())
+}
+
+/// Copies the channel parts of pixel-major images `[b × h × w × c]` side by side into the
+/// zero-padded pixel rows of `padded` (`(h + 2) × (w + 2)` per image, `Σc` per pixel), each
+/// pixel's part through `put` (a copy, or a rounding to bf16).
+fn pad_parts<T>(
+    padded: &mut [T],
+    parts: &[(&[f32], usize)],
+    (b, h, w): (usize, usize, usize),
+    put: impl Fn(&mut [T], &[f32]),
+) {
+    let cin: usize = parts.iter().map(|p| p.1).sum();
+    let (ph, pw) = (h + 2, w + 2);
+    let mut c0 = 0;
+    for &(data, c) in parts {
+        for (i, px) in data.chunks_exact(c).take(b * h * w).enumerate() {
+            let (bi, y, x) = (i / (h * w), i / w % h, i % w);
+            let q = ((bi * ph + y + 1) * pw + x + 1) * cin + c0;
+            put(&mut padded[q..q + c], px);
+        }
+        c0 += c;
+    }
+}
+
+/// The interior of the padded-position products `acc` (`out = dst.len() / (b·h·w)` values
+/// per position) into `dst[b × h × w × out]`, ReLU applied when `relu`.
+fn unpad_out(dst: &mut [f32], acc: &[f32], (b, h, w): (usize, usize, usize), relu: bool) {
+    let out = dst.len() / (b * h * w).max(1);
+    let (ph, pw) = (h + 2, w + 2);
+    for (i, d) in dst.chunks_exact_mut(out.max(1)).enumerate() {
         let (bi, y, x) = (i / (h * w), i / w % h, i % w);
         let q = ((bi * ph + y) * pw + x) * out;
         let src = &acc[q..q + out];
@@ -691,7 +714,6 @@ pub(crate) fn conv3x3(
             d.copy_from_slice(src);
         }
     }
-    Ok(())
 }
 
 /// A 3×3 convolution's weight `[out × cin × 3 × 3]` as three bf16 AMX operands, one per kernel
@@ -741,15 +763,7 @@ pub(crate) fn conv3x3_bf16(
     let (ph, pw) = (h + 2, wd + 2);
     let m = b * ph * pw;
     let mut padded = vec![0u16; 2 * pw * cin + crate::amx::operand_len(m, cin, &w[0])];
-    let mut c0 = 0;
-    for &(data, c) in parts {
-        for (i, px) in data.chunks_exact(c).enumerate() {
-            let (bi, y, x) = (i / (h * wd), i / wd % h, i % wd);
-            let q = ((bi * ph + y + 1) * pw + x + 1) * cin + c0;
-            crate::amx::to_bf16(&mut padded[q..q + c], px);
-        }
-        c0 += c;
-    }
+    pad_parts(&mut padded, parts, (b, h, wd), crate::amx::to_bf16);
     let mut acc = vec![0f32; m * out];
     fill_rows(&mut acc, bias);
     let threads = candle_core::utils::get_num_threads();
@@ -759,18 +773,7 @@ pub(crate) fn conv3x3_bf16(
             .ok_or_else(|| extent_error("convolution input"))?;
         crate::amx::matmul(&mut acc, a, cin, wk, true, threads).map_err(candle_core::Error::Msg)?;
     }
-    for (i, d) in dst.chunks_exact_mut(out).enumerate() {
-        let (bi, y, x) = (i / (h * wd), i / wd % h, i % wd);
-        let q = ((bi * ph + y) * pw + x) * out;
-        let src = &acc[q..q + out];
-        if relu {
-            for (d, s) in d.iter_mut().zip(src) {
-                *d = s.max(0.0);
-            }
-        } else {
-            d.copy_from_slice(src);
-        }
-    }
+    unpad_out(dst, &acc, (b, h, wd), relu);
     Ok(())
 }
 
