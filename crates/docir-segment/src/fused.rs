@@ -835,21 +835,10 @@ pub(crate) mod test_access {
     pub(crate) fn attention(
         out: &mut [f32],
         qkv: &[f32],
-        b: usize,
-        n: usize,
-        c: usize,
+        (b, n, c): (usize, usize, usize),
         heads: usize,
+        bf16: bool,
     ) -> candle_core::Result<()> {
-        super::attention(out, qkv, b, n, c, heads, false)
-    }
-    pub(crate) fn attention_bf16(
-        out: &mut [f32],
-        qkv: &[f32],
-        b: usize,
-        n: usize,
-        c: usize,
-        heads: usize,
-    ) -> candle_core::Result<()> {
-        super::attention(out, qkv, b, n, c, heads, true)
+        super::attention(out, qkv, b, n, c, heads, bf16)
     }
 }

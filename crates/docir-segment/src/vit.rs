@@ -704,31 +704,15 @@ mod fused_tests {
             .unwrap()
             .reshape((b, n, c))
             .unwrap();
-        let mut got = vec![0f32; b * n * c];
-        k::attention(
-            &mut got,
-            &qkv.flatten_all().unwrap().to_vec1().unwrap(),
-            b,
-            n,
-            c,
-            heads,
-        )
-        .unwrap();
-        let got = Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap();
-        assert!(max_rel(&got, &want) < 1e-5);
-        if crate::amx::available() {
+        let qkv = qkv.flatten_all().unwrap().to_vec1().unwrap();
+        let run = |bf16| {
             let mut got = vec![0f32; b * n * c];
-            k::attention_bf16(
-                &mut got,
-                &qkv.flatten_all().unwrap().to_vec1().unwrap(),
-                b,
-                n,
-                c,
-                heads,
-            )
-            .unwrap();
-            let got = Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap();
-            let e = max_rel(&got, &want);
+            k::attention(&mut got, &qkv, (b, n, c), heads, bf16).unwrap();
+            Tensor::from_vec(got, (b, n, c), &Device::Cpu).unwrap()
+        };
+        assert!(max_rel(&run(false), &want) < 1e-5);
+        if crate::amx::available() {
+            let e = max_rel(&run(true), &want);
             assert!(
                 e > 0.0 && e < 3e-2,
                 "bf16 attention: relative difference {e}"

@@ -60,7 +60,6 @@ enum Image<'a> {
 
 impl<'a> Src<'a> {
     /// Image `i` (of `img` values) in place.
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     fn image(&self, i: usize, img: usize) -> Image<'a> {
         match *self {
             Src::F32(x) => Image::F32(&x[i * img..(i + 1) * img]),
@@ -82,20 +81,15 @@ impl<'a> Src<'a> {
     fn block(&self, i0: usize, nb: usize, img: usize) -> alloc::borrow::Cow<'a, [f32]> {
         match *self {
             Src::F32(x) => alloc::borrow::Cow::Borrowed(&x[i0 * img..(i0 + nb) * img]),
-            Src::U8 {
-                data,
-                scale,
-                views,
-                view,
-                groups,
-            } => {
+            Src::U8 { .. } => {
                 // Appended image by image: zeroing the block first was a pass as long as
                 // the conversion.
                 let mut out = Vec::with_capacity(nb * img);
                 for k in 0..nb {
-                    let (n, g) = ((i0 + k) / groups, (i0 + k) % groups);
-                    let off = ((n * views + view) * groups + g) * img;
-                    u8_to_f32_append(&mut out, &data[off..off + img], scale);
+                    match self.image(i0 + k, img) {
+                        Image::U8(data, scale) => u8_to_f32_append(&mut out, data, scale),
+                        Image::F32(x) => out.extend_from_slice(x),
+                    }
                 }
                 alloc::borrow::Cow::Owned(out)
             }
