@@ -17,8 +17,8 @@ use docir_sim::env::{Action, Env as _, Observation, SimEnv};
 use docir_sim::StateBank;
 
 use super::{
-    read_result, target_name, task_name, write_atomic, write_result, BankSource, Cell, GridError,
-    GridSpec, Job, RunKey, RunLock, RunResult,
+    read_result, write_atomic, write_result, BankSource, Cell, GridError, GridSpec, Job, RunKey,
+    RunLock, RunResult,
 };
 
 /// Seeds of the Pick episodes a Place bank is collected from.
@@ -204,12 +204,6 @@ fn train(
     // Reported on the test episodes, never on the selection episodes that chose `best`.
     let r = evaluate_set(&agent, &mut envs, n, SeedSet::Test, 0).map_err(|e| job_err(job, e))?;
     let result = RunResult {
-        task: task_name(k.task).into(),
-        target: target_name(k.target).into(),
-        cubes: k.cubes,
-        plates: k.plates,
-        method: k.method.name().into(),
-        seed: k.seed,
         env_steps: summary.global_step,
         wall_clock_s: summary.elapsed_s,
         best_step,
@@ -219,6 +213,7 @@ fn train(
         success: r.successes as f64 / r.episodes as f64,
         mean_length: r.mean_length,
         reward: docir_sim::task::reward_id(&cfg.env).into(),
+        ..RunResult::of(k)
     };
     write_result(&dir, &result)?;
     log(&format!(

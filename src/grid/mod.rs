@@ -855,6 +855,28 @@ pub struct RunResult {
 }
 
 impl RunResult {
+    /// A result naming run `k` (task, cell, method, seed and reward) with every figure zero,
+    /// for the caller to fill in.
+    pub fn of(k: &RunKey) -> Self {
+        Self {
+            task: task_name(k.task).into(),
+            target: target_name(k.target).into(),
+            cubes: k.cubes,
+            plates: k.plates,
+            method: k.method.name().into(),
+            seed: k.seed,
+            env_steps: 0,
+            wall_clock_s: 0.0,
+            best_step: 0,
+            selection_success: 0.0,
+            test_episodes: 0,
+            test_successes: 0,
+            success: 0.0,
+            mean_length: 0.0,
+            reward: k.reward().into(),
+        }
+    }
+
     /// Whether this result belongs to `k`, was trained with `k`'s reward and is internally
     /// consistent.
     pub fn matches(&self, k: &RunKey) -> bool {
@@ -1468,12 +1490,6 @@ time = "01:00:00"
         // Trained to the budget's last whole rollout.
         let steps = spec.budget_of(&k) / batch * batch;
         let r = RunResult {
-            task: task_name(k.task).into(),
-            target: target_name(k.target).into(),
-            cubes: k.cubes,
-            plates: k.plates,
-            method: k.method.name().into(),
-            seed: k.seed,
             env_steps: steps,
             wall_clock_s: 1.0,
             best_step: steps,
@@ -1482,7 +1498,7 @@ time = "01:00:00"
             test_successes: 5,
             success: 0.5,
             mean_length: 20.0,
-            reward: k.reward().into(),
+            ..RunResult::of(&k)
         };
         fs::create_dir_all(spec.run_dir(&k)).unwrap();
         write_result(&spec.run_dir(&k), &r).unwrap();
@@ -1512,21 +1528,10 @@ time = "01:00:00"
         });
         spec.validate().unwrap();
         let at = |steps: u64, best_step: u64, selection: f64| RunResult {
-            task: task_name(k.task).into(),
-            target: target_name(k.target).into(),
-            cubes: k.cubes,
-            plates: k.plates,
-            method: k.method.name().into(),
-            seed: k.seed,
             env_steps: steps / batch * batch,
-            wall_clock_s: 1.0,
             best_step,
             selection_success: selection,
-            test_episodes: 10,
-            test_successes: 5,
-            success: 0.5,
-            mean_length: 20.0,
-            reward: k.reward().into(),
+            ..RunResult::of(&k)
         };
         let x = spec.budget.extend.unwrap();
         // No result yet, or short of the base budget: the base budget.
