@@ -1527,10 +1527,14 @@ time = "01:00:00"
             place_max: spec.budget.place,
         });
         spec.validate().unwrap();
+        // `matches` wants a consistent test figure.
         let at = |steps: u64, best_step: u64, selection: f64| RunResult {
             env_steps: steps / batch * batch,
             best_step,
             selection_success: selection,
+            test_episodes: 10,
+            test_successes: 5,
+            success: 0.5,
             ..RunResult::of(&k)
         };
         let x = spec.budget.extend.unwrap();
