@@ -402,6 +402,122 @@ mod avx512 {
     }
 }
 
+/// The general kernel for AVX2 + FMA CPUs (AMD Zen, Intel before AVX-512): a tile of
+/// [`AVX2_ROWS`] rows × one 16-float vector (two 8-float registers), 12 accumulators of the 16
+/// registers. Each element is summed in the same order with the same fused multiply-adds as
+/// [`avx512::micro`], so both give the same results bit for bit.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::Epilogue;
+    use core::arch::x86_64::*;
+
+    /// `acc[r] = Σ_t a[rows[r] + steps[t]] · b[t·b_stride .. +16]`, then for the first `nr`
+    /// rows `out[rows_out[r] ..+16] = act((out +) acc + bias)`.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; every `a`, `b` and `out` offset named above (for `r < R`,
+    /// `t < steps.len()`) lies inside the allocation its pointer points into; `out` aliases
+    /// neither `a` nor `b`.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+    pub(super) unsafe fn micro<const R: usize>(
+        a: *const f32,
+        rows: &[usize; R],
+        steps: &[usize],
+        b: *const f32,
+        b_stride: usize,
+        out: *mut f32,
+        rows_out: &[usize; R],
+        nr: usize,
+        epi: Epilogue<'_>,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        let ar: [*const f32; R] = core::array::from_fn(|r| a.wrapping_add(rows[r]));
+        let mut bp = b;
+        for &s in steps {
+            // SAFETY: b + t·b_stride .. +16 is in bounds by the function's contract.
+            let (b0, b1) = unsafe { (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8))) };
+            for r in 0..R {
+                // SAFETY: a + rows[r] + steps[t] is in bounds by the function's contract.
+                let x = unsafe { _mm256_broadcast_ss(&*ar[r].add(s)) };
+                acc[r][0] = _mm256_fmadd_ps(x, b0, acc[r][0]);
+                acc[r][1] = _mm256_fmadd_ps(x, b1, acc[r][1]);
+            }
+            bp = bp.wrapping_add(b_stride);
+        }
+        let zero = _mm256_setzero_ps();
+        for r in 0..nr.min(R) {
+            for h in 0..2 {
+                // SAFETY: in bounds by the contract; bias has 16 elements when present.
+                unsafe {
+                    let o = out.add(rows_out[r] + 8 * h);
+                    let mut y = acc[r][h];
+                    if let Some(bias) = epi.bias {
+                        y = _mm256_add_ps(y, _mm256_loadu_ps(bias.as_ptr().add(8 * h)));
+                    }
+                    if epi.accumulate {
+                        y = _mm256_add_ps(y, _mm256_loadu_ps(o));
+                    }
+                    if epi.relu {
+                        y = _mm256_max_ps(y, zero);
+                    }
+                    _mm256_storeu_ps(o, y);
+                }
+            }
+        }
+    }
+}
+
+/// Rows of the AVX2 kernel's tile: 6 × 2 accumulators, two registers for `b` and one for the
+/// broadcast input leave one of the 16 free.
+const AVX2_ROWS: usize = 6;
+
+/// Proof that this CPU has AVX2 and FMA (see [`Avx512`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Avx2Fma(());
+
+impl Avx2Fma {
+    /// `Some` when the CPU has AVX2 and FMA.
+    pub fn detect() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            (std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"))
+            .then_some(Avx2Fma(()))
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            None
+        }
+    }
+}
+
+/// The vector instruction set the kernels run with, proven present by run-time detection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Simd {
+    /// 16-float registers: the general kernel and the fused first-layer forward.
+    Avx512(Avx512),
+    /// 8-float registers: the general kernel (same sums as AVX-512, bit for bit).
+    Avx2(Avx2Fma),
+}
+
+impl Simd {
+    /// The widest set this CPU has: AVX-512F, else AVX2 + FMA, else `None` (the portable
+    /// kernel).
+    pub fn detect() -> Option<Self> {
+        Avx512::detect()
+            .map(Simd::Avx512)
+            .or_else(|| Avx2Fma::detect().map(Simd::Avx2))
+    }
+
+    fn avx512(self) -> Option<Avx512> {
+        match self {
+            Simd::Avx512(c) => Some(c),
+            Simd::Avx2(_) => None,
+        }
+    }
+}
+
 /// Proof that this CPU has AVX-512F: only [`Avx512::detect`] makes one (the field is
 /// private), so no call site reaches the AVX-512 kernels without run-time detection having
 /// succeeded first. Copying it around is fine: the CPU does not change.
@@ -491,7 +607,7 @@ fn tiles(
     mut out: OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
-    fast: Option<Avx512>,
+    fast: Option<Simd>,
 ) {
     assert_eq!(
         rows_a.len(),
@@ -562,7 +678,7 @@ fn group<const R: usize, const V: usize>(
     out: &mut OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
-    fast: Option<Avx512>,
+    fast: Option<Simd>,
 ) {
     let col = v0 * LANES;
     // Steps in chunks whose rows of `b` (16 KiB) stay in L1 while every row tile passes over
@@ -603,15 +719,49 @@ fn tile_rows_pass<const R: usize, const V: usize>(
     rows_out: &[usize],
     col: usize,
     epi: Epilogue<'_>,
-    fast: Option<Avx512>,
+    fast: Option<Simd>,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(Simd::Avx2(_)) = fast {
+        // One vector at a time: sixteen registers hold one vector's tile of rows.
+        for v in 0..V {
+            let e = Epilogue {
+                bias: epi.bias.map(|bias| &bias[v * LANES..]),
+                ..epi
+            };
+            let bv = &b[v * LANES..];
+            for (ta, to) in rows_a.chunks(AVX2_ROWS).zip(rows_out.chunks(AVX2_ROWS)) {
+                let nr = ta.len();
+                let ra: [usize; AVX2_ROWS] = core::array::from_fn(|r| ta[r.min(nr - 1)]);
+                let ro: [usize; AVX2_ROWS] =
+                    core::array::from_fn(|r| to[r.min(nr - 1)] + col + v * LANES);
+                // SAFETY: `fast` holds an [`Avx2Fma`], which only run-time detection makes;
+                // `tiles` checked every a/b/out offset of the group's V vectors (this is
+                // vector v of them); the output is written as in the AVX-512 case below.
+                unsafe {
+                    avx2::micro::<AVX2_ROWS>(
+                        a.as_ptr(),
+                        &ra,
+                        steps,
+                        bv.as_ptr(),
+                        b_stride,
+                        out.ptr,
+                        &ro,
+                        nr,
+                        e,
+                    );
+                }
+            }
+        }
+        return;
+    }
     for (ta, to) in rows_a.chunks(R).zip(rows_out.chunks(R)) {
         let nr = ta.len();
         // Short tiles repeat their last row; only the first `nr` are stored.
         let ra: [usize; R] = core::array::from_fn(|r| ta[r.min(nr - 1)]);
         let ro: [usize; R] = core::array::from_fn(|r| to[r.min(nr - 1)] + col);
         #[cfg(target_arch = "x86_64")]
-        if fast.is_some() {
+        if let Some(Simd::Avx512(_)) = fast {
             // SAFETY: `fast` holds an [`Avx512`], which only run-time detection makes; `tiles`
             // checked that every a/b/out offset the kernel forms is inside its slice (`b`
             // here starts at step t0 and column `col`: (T-1-t0)·b_stride + 16V ≤ b.len());
@@ -650,7 +800,7 @@ struct Plan {
     k_order: Vec<usize>,
     /// The fused forward of an image layer with 16 output channels (see [`Plan::patch`]).
     patch: bool,
-    fast: Option<Avx512>,
+    fast: Option<Simd>,
 }
 
 impl Plan {
@@ -659,7 +809,7 @@ impl Plan {
         input: ActLayout,
         w: &[usize],
         spec: ConvSpec,
-        fast: Option<Avx512>,
+        fast: Option<Simd>,
     ) -> Result<Self> {
         let nchw = match (input, x) {
             (ActLayout::Nchw, _) => x.to_vec(),
@@ -772,8 +922,8 @@ impl Plan {
     /// layer ran at a quarter of the FMA peak. (Its weight gradient stays on the general
     /// kernel: a vectors-over-positions version, summing in another order, was only ~3 %
     /// faster, the pass being bound by reading the images and gradients.)
-    fn patch(g: &Geom, input: ActLayout, spec: ConvSpec, fast: Option<Avx512>) -> bool {
-        fast.is_some()
+    fn patch(g: &Geom, input: ActLayout, spec: ConvSpec, fast: Option<Simd>) -> bool {
+        fast.and_then(Simd::avx512).is_some()
             && input == ActLayout::Nchw
             && !spec.input_grad
             && g.o == LANES
@@ -803,7 +953,7 @@ impl Plan {
             let nb = out_b.len / (p * o);
             let i0 = bi * bsz;
             #[cfg(target_arch = "x86_64")]
-            if let (true, Some(cpu)) = (self.patch, self.fast) {
+            if let (true, Some(cpu)) = (self.patch, self.fast.and_then(Simd::avx512)) {
                 // Images read in place (u8 converted in the kernel, no f32 block).
                 let mut out_b = out_b;
                 let out = out_b.as_uninit();
@@ -1011,7 +1161,7 @@ pub fn conv2d_nhwc(
 ) -> Result<Tensor> {
     let (o, _, _, _) = w.dims4()?;
     let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32;
-    let fast = Avx512::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
+    let fast = Simd::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
     let plan = if cpu_f32 && spec.padding == 0 {
         Some(Plan::new(x.dims(), layout, w.dims(), spec, fast)?)
     } else {
@@ -1232,7 +1382,7 @@ impl ConvStack {
         {
             return Ok(None);
         }
-        let fast = Avx512::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
+        let fast = Simd::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get()));
         let mut plans = Vec::with_capacity(layers.len());
         let mut dims = dims.to_vec();
         let mut layout = ActLayout::Nchw;
@@ -1573,11 +1723,83 @@ mod tests {
         check(ActLayout::Nhwc, (4, 32, 7, 7), 32, 3, 1, false, true, 6);
     }
 
+    /// The AVX2 and AVX-512 kernels sum each element in the same order with fused
+    /// multiply-adds, so a run gives the same curve on either CPU: both against each other
+    /// where the CPU has both, and the AVX2 kernel against a scalar `mul_add` statement of the
+    /// sums on any AVX2 CPU.
+    #[test]
+    fn the_avx2_kernel_sums_as_the_avx512_kernel() {
+        let Some(avx2) = Avx2Fma::detect() else {
+            return;
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(43);
+        // Compact layers 0 (64 taps: one pass) and 1-2 (144 and 288 taps × 32 channels: the
+        // steps in chunks through the output), the NHWC ones with their input gradient.
+        for (dims, layout, o, k, stride) in [
+            ([7, 4, 64, 64], ActLayout::Nchw, 16, 4, 4),
+            ([5, 16, 16, 16], ActLayout::Nhwc, 32, 3, 2),
+            ([5, 7, 7, 32], ActLayout::Nhwc, 32, 3, 1),
+        ] {
+            let spec = ConvSpec {
+                input_grad: layout == ActLayout::Nhwc,
+                ..ConvSpec::new(stride)
+            };
+            let c = if layout == ActLayout::Nchw {
+                dims[1]
+            } else {
+                dims[3]
+            };
+            let plan = |fast| {
+                let mut p = Plan::new(&dims, layout, &[o, c, k, k], spec, fast).unwrap();
+                p.patch = false;
+                p
+            };
+            let p2 = plan(Some(Simd::Avx2(avx2)));
+            let g = p2.g;
+            let x = rand_vec(g.n * g.img(), &mut rng);
+            let w = rand_vec(o * c * k * k, &mut rng);
+            let b = rand_vec(o, &mut rng);
+            let gm = rand_vec(g.n * g.p() * o, &mut rng);
+            let y2 = p2.forward(&x, &w, &b, true);
+            let bw2 = p2.backward(&x, &w, &gm, spec.input_grad);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            if layout == ActLayout::Nchw {
+                // out[(n·P + p)·O + oc] = relu(Σ_t x[corner + tap_t] · wp[t·O + oc] + b[oc]),
+                // the taps summed from zero in order.
+                let wp = p2.pack(&w, true);
+                let mut want = vec![0f32; g.n * g.p() * o];
+                for (pos, row) in want.chunks_exact_mut(o).enumerate() {
+                    let corner = (pos / g.p()) * g.img() + p2.corners[pos % g.p()];
+                    for (oc, dst) in row.iter_mut().enumerate() {
+                        let mut acc = 0f32;
+                        for (t, &tap) in p2.taps.iter().enumerate() {
+                            acc = x[corner + tap].mul_add(wp[t * o + oc], acc);
+                        }
+                        *dst = (acc + b[oc]).max(0.0);
+                    }
+                }
+                assert_eq!(bits(&y2), bits(&want), "AVX2 forward != mul_add sums");
+            }
+            if let Some(cpu) = Avx512::detect() {
+                let p5 = plan(Some(Simd::Avx512(cpu)));
+                assert_eq!(bits(&y2), bits(&p5.forward(&x, &w, &b, true)));
+                let bw5 = p5.backward(&x, &w, &gm, spec.input_grad);
+                assert_eq!(bits(&bw2.1), bits(&bw5.1), "weight gradients differ");
+                assert_eq!(bits(&bw2.2), bits(&bw5.2), "bias gradients differ");
+                if let (Some(a), Some(b)) = (&bw2.0, &bw5.0) {
+                    assert_eq!(bits(a), bits(b), "input gradients differ");
+                }
+            }
+            assert!(y2.iter().any(|&v| v > 0.0));
+        }
+    }
+
     #[test]
     fn the_fused_first_layer_is_the_general_kernel_bit_for_bit() {
         let Some(cpu) = Avx512::detect() else {
             return;
         };
+        let cpu = Simd::Avx512(cpu);
         let mut rng = ChaCha8Rng::seed_from_u64(41);
         // 64² (one 16-position tile per output row) and 128 × 64 (two), 3 and 4 channels.
         for (n, c, h, wd) in [(5, 4, 64, 64), (3, 3, 68, 128)] {
@@ -1832,7 +2054,7 @@ mod tests {
                     input_grad: layout == ActLayout::Nhwc,
                     ..ConvSpec::new(stride)
                 },
-                Avx512::detect(),
+                Simd::detect(),
             )
             .unwrap();
             let mut plan = plan;
