@@ -14,8 +14,8 @@
 //! - GELU (erf, a rational approximation accurate to float precision), layer scale and
 //!   residual in one pass each.
 //!
-//! The element-wise loops are written so that LLVM vectorises them; on CPUs with AVX-512F
-//! (detected at run time) they are compiled for it as well.
+//! The element-wise loops are written so that LLVM vectorises them; on CPUs with AVX-512F or
+//! AVX2 (detected at run time) they are compiled for it as well.
 // Only the `gemm` calls are unsafe: [`matmul`] checks every extent against its slices first.
 #![allow(unsafe_code)]
 
@@ -38,8 +38,17 @@ fn has_avx512() -> bool {
     }
 }
 
-/// Runs `$body` (an expression over locals) compiled for AVX-512F when the CPU has it and for
-/// the baseline target otherwise: the same source, so the same results.
+/// Whether the CPU has AVX2 (checked once, at run time).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2() -> bool {
+    use std::sync::OnceLock;
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx2"))
+}
+
+/// Runs `$body` (an expression over locals) compiled for AVX-512F or AVX2 when the CPU has
+/// it and for the baseline target otherwise: the same source (no fused multiply-adds are
+/// introduced), so the same results.
 macro_rules! dispatch {
     (fn $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
         fn $name($($arg: $ty),*) {
@@ -54,6 +63,15 @@ macro_rules! dispatch {
                 if has_avx512() {
                     // SAFETY: the CPU has AVX-512F (detected at run time).
                     unsafe { wide($($arg),*) };
+                    return;
+                }
+                #[target_feature(enable = "avx2")]
+                fn avx2($($arg: $ty),*) {
+                    generic($($arg),*)
+                }
+                if has_avx2() {
+                    // SAFETY: the CPU has AVX2 (detected at run time).
+                    unsafe { avx2($($arg),*) };
                     return;
                 }
             }

@@ -97,7 +97,7 @@ impl<'a> Src<'a> {
     }
 }
 
-/// `src[i] · scale` appended to `out`, 16 lanes at a time on AVX-512 CPUs (the baseline
+/// `src[i] · scale` appended to `out`, 16 or 8 lanes at a time on AVX-512 or AVX2 CPUs (the baseline
 /// target's version of the same loop ran at ~2 cycles per value, 8 % of a training run);
 /// written in place, without zeroing the floats first.
 fn u8_to_f32_append(out: &mut Vec<f32>, src: &[u8], scale: f32) {
@@ -105,11 +105,13 @@ fn u8_to_f32_append(out: &mut Vec<f32>, src: &[u8], scale: f32) {
     out.reserve(src.len());
     let spare = &mut out.spare_capacity_mut()[..src.len()];
     #[cfg(target_arch = "x86_64")]
-    if let Some(cpu) = Avx512::detect() {
-        u8_to_f32_avx512_uninit(cpu, spare, src, scale);
-    } else {
-        for (d, s) in spare.iter_mut().zip(src) {
-            d.write(f32::from(*s) * scale);
+    match Simd::detect() {
+        Some(Simd::Avx512(cpu)) => u8_to_f32_avx512_uninit(cpu, spare, src, scale),
+        Some(Simd::Avx2(cpu)) => u8_to_f32_avx2_uninit(cpu, spare, src, scale),
+        None => {
+            for (d, s) in spare.iter_mut().zip(src) {
+                d.write(f32::from(*s) * scale);
+            }
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -135,6 +137,24 @@ fn u8_to_f32_avx512_uninit(
         }
     }
     // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
+    unsafe { convert(dst, src, scale) }
+}
+
+/// The loop of [`u8_to_f32_append`] compiled for AVX2 (the same values, bit for bit).
+#[cfg(target_arch = "x86_64")]
+fn u8_to_f32_avx2_uninit(
+    _cpu: Avx2Fma,
+    dst: &mut [core::mem::MaybeUninit<f32>],
+    src: &[u8],
+    scale: f32,
+) {
+    #[target_feature(enable = "avx2")]
+    fn convert(dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            d.write(f32::from(*s) * scale);
+        }
+    }
+    // SAFETY: an `Avx2Fma` exists only where the CPU has AVX2.
     unsafe { convert(dst, src, scale) }
 }
 
