@@ -20,7 +20,7 @@
 #![allow(unsafe_code)]
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, Layout, Shape};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -817,6 +817,611 @@ impl CustomOp1 for GeluErf {
         let mut out = vec![0f32; src.len()];
         gelu_into(&mut out, src);
         Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Differentiable ops for fine-tuning (the trained blocks' parameters are variables, so the
+// fused block above steps aside). candle states layer norm, softmax and the erf GELU as chains
+// of element-wise ops, each a pass over memory with its own allocation, forward and again
+// backward (layer norm: 9 ops forward, about twice as many backward). Each op here is one pass
+// forward and one backward, with the formulas written out.
+
+/// The contiguous f32 data of one argument of a custom op.
+fn op_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{what}: f32 only, got {:?}", s.dtype());
+    };
+    let Some((a, e)) = l.contiguous_offsets() else {
+        candle_core::bail!("{what}: contiguous input only");
+    };
+    v.get(a..e).ok_or_else(|| extent_error(what))
+}
+
+/// Runs `f` on the contiguous f32 CPU data of `ts` (made contiguous first where needed).
+fn with_slices<R>(
+    ts: &[&Tensor],
+    what: &str,
+    f: impl FnOnce(&[&[f32]]) -> candle_core::Result<R>,
+) -> candle_core::Result<R> {
+    let ts: Vec<Tensor> = ts
+        .iter()
+        .map(|t| t.contiguous())
+        .collect::<candle_core::Result<_>>()?;
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let Some(s) = cpu_f32_slices(&guards) else {
+        candle_core::bail!("{what}: f32 CPU tensors only");
+    };
+    f(&s)
+}
+
+dispatch! {
+    fn layer_norm_backward_rows(
+        dx: &mut [f32],
+        dw: &mut [f32],
+        db: &mut [f32],
+        x: &[f32],
+        g: &[f32],
+        w: &[f32],
+        eps: f32
+    ) {
+        // x̂ = (x − μ)·r, y = x̂·w + b: dx = r·(d − mean(d) − x̂·mean(d·x̂)) with d = g·w;
+        // dw = Σ_rows g·x̂, db = Σ_rows g, summed in row order.
+        let c = w.len();
+        if c == 0 {
+            return;
+        }
+        let mut d = vec![0f32; c];
+        let mut xh = vec![0f32; c];
+        for ((dxr, xr), gr) in dx.chunks_exact_mut(c).zip(x.chunks_exact(c)).zip(g.chunks_exact(c)) {
+            let mean = sum(xr) / c as f32;
+            let mut acc = [0f32; LANES];
+            let mut chunks = xr.chunks_exact(LANES);
+            for ch in &mut chunks {
+                for (a, v) in acc.iter_mut().zip(ch) {
+                    let t = *v - mean;
+                    *a += t * t;
+                }
+            }
+            let mut var: f32 = acc.iter().sum();
+            for v in chunks.remainder() {
+                let t = *v - mean;
+                var += t * t;
+            }
+            let r = 1.0 / (var / c as f32 + eps).sqrt();
+            for ((((xhv, dv), xv), gv), wv) in xh.iter_mut().zip(d.iter_mut()).zip(xr).zip(gr).zip(w) {
+                *xhv = (*xv - mean) * r;
+                *dv = *gv * *wv;
+            }
+            let mut dot = [0f32; LANES];
+            let mut dc = d.chunks_exact(LANES);
+            let mut xc = xh.chunks_exact(LANES);
+            for (a, b) in (&mut dc).zip(&mut xc) {
+                for ((o, p), q) in dot.iter_mut().zip(a).zip(b) {
+                    *o += *p * *q;
+                }
+            }
+            let mut dxh: f32 = dot.iter().sum();
+            for (p, q) in dc.remainder().iter().zip(xc.remainder()) {
+                dxh += *p * *q;
+            }
+            let (md, mdx) = (sum(&d) / c as f32, dxh / c as f32);
+            for ((o, dv), xhv) in dxr.iter_mut().zip(&d).zip(&xh) {
+                *o = r * (*dv - md - *xhv * mdx);
+            }
+            for (((dwv, dbv), gv), xhv) in dw.iter_mut().zip(db.iter_mut()).zip(gr).zip(&xh) {
+                *dwv += *gv * *xhv;
+                *dbv += *gv;
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn softmax_backward_rows(dx: &mut [f32], y: &[f32], g: &[f32], n: usize) {
+        // dx = y·(g − Σ g·y), row by row.
+        if n == 0 {
+            return;
+        }
+        for ((dr, yr), gr) in dx.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
+            let mut acc = [0f32; LANES];
+            let mut yc = yr.chunks_exact(LANES);
+            let mut gc = gr.chunks_exact(LANES);
+            for (a, b) in (&mut yc).zip(&mut gc) {
+                for ((o, p), q) in acc.iter_mut().zip(a).zip(b) {
+                    *o += *p * *q;
+                }
+            }
+            let mut dot: f32 = acc.iter().sum();
+            for (p, q) in yc.remainder().iter().zip(gc.remainder()) {
+                dot += *p * *q;
+            }
+            for ((o, yv), gv) in dr.iter_mut().zip(yr).zip(gr) {
+                *o = *yv * (*gv - dot);
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn gelu_backward_into(dx: &mut [f32], x: &[f32], g: &[f32]) {
+        // d/dx [x·Φ(x)] = Φ(x) + x·φ(x), φ(x) = exp(−x²/2)/√(2π).
+        const INV_SQRT_2PI: f32 = 0.398_942_3;
+        for ((o, xv), gv) in dx.iter_mut().zip(x).zip(g) {
+            let v = *xv;
+            let cdf = 0.5 * (1.0 + erf(v * core::f32::consts::FRAC_1_SQRT_2));
+            let pdf = exp_neg(-0.5 * v * v) * INV_SQRT_2PI;
+            *o = *gv * (cdf + v * pdf);
+        }
+    }
+}
+
+/// Layer norm over the last dimension, `(x, weight, bias)`, with its backward.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct LayerNormTrain {
+    pub(crate) eps: f32,
+}
+
+impl CustomOp3 for LayerNormTrain {
+    fn name(&self) -> &'static str {
+        "docir-layer-norm-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = op_slice(s1, l1, "layer norm input")?;
+        let w = op_slice(s2, l2, "layer norm weight")?;
+        let b = op_slice(s3, l3, "layer norm bias")?;
+        if w.is_empty() || b.len() != w.len() || l1.dims().last() != Some(&w.len()) {
+            candle_core::bail!(
+                "layer norm: input {:?}, weight {}, bias {}",
+                l1.dims(),
+                w.len(),
+                b.len()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        layer_norm_rows(&mut out, x, w, b, self.eps);
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let c = w.elem_count();
+        let (dx, dw, db) = with_slices(&[x, g, w], "layer norm backward", |s| {
+            let (mut dx, mut dw, mut db) = (vec![0f32; s[0].len()], vec![0f32; c], vec![0f32; c]);
+            layer_norm_backward_rows(&mut dx, &mut dw, &mut db, s[0], s[1], s[2], self.eps);
+            Ok((dx, dw, db))
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
+            Some(Tensor::from_vec(db, w.shape(), w.device())?),
+        ))
+    }
+}
+
+/// Softmax over the last dimension, with its backward.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SoftmaxLastTrain;
+
+impl CustomOp1 for SoftmaxLastTrain {
+    fn name(&self) -> &'static str {
+        "docir-softmax-train"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = op_slice(s, l, "softmax input")?;
+        let mut out = x.to_vec();
+        softmax_rows(&mut out, l.dims().last().copied().unwrap_or(0));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let n = y.dims().last().copied().unwrap_or(0);
+        let dx = with_slices(&[y, g], "softmax backward", |s| {
+            let mut dx = vec![0f32; s[0].len()];
+            softmax_backward_rows(&mut dx, s[0], s[1], n);
+            Ok(dx)
+        })?;
+        Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
+    }
+}
+
+/// The erf GELU with its backward.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct GeluErfTrain;
+
+impl CustomOp1 for GeluErfTrain {
+    fn name(&self) -> &'static str {
+        "docir-gelu-erf-train"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        GeluErf.cpu_fwd(s, l)
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let dx = with_slices(&[x, g], "gelu backward", |s| {
+            let mut dx = vec![0f32; s[0].len()];
+            gelu_backward_into(&mut dx, s[0], s[1]);
+            Ok(dx)
+        })?;
+        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+    }
+}
+
+dispatch! {
+    fn column_sums(dst: &mut [f32], g: &[f32]) {
+        // dst[j] += Σ_rows g[i, j], in row order.
+        let c = dst.len();
+        if c == 0 {
+            return;
+        }
+        for row in g.chunks_exact(c) {
+            for (o, v) in dst.iter_mut().zip(row) {
+                *o += *v;
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn scaled_residual_rows(out: &mut [f32], x: &[f32], a: &[f32], s: &[f32]) {
+        let c = s.len();
+        if c == 0 {
+            return;
+        }
+        for ((o, xr), ar) in out.chunks_exact_mut(c).zip(x.chunks_exact(c)).zip(a.chunks_exact(c)) {
+            for (((o, xv), av), sv) in o.iter_mut().zip(xr).zip(ar).zip(s) {
+                *o = *xv + *av * *sv;
+            }
+        }
+    }
+}
+
+dispatch! {
+    fn scaled_residual_backward(da: &mut [f32], ds: &mut [f32], a: &[f32], g: &[f32], s: &[f32]) {
+        // da = g·s, ds = Σ_rows g·a.
+        let c = s.len();
+        if c == 0 {
+            return;
+        }
+        for ((dr, ar), gr) in da.chunks_exact_mut(c).zip(a.chunks_exact(c)).zip(g.chunks_exact(c)) {
+            for ((((d, dsv), av), gv), sv) in dr.iter_mut().zip(ds.iter_mut()).zip(ar).zip(gr).zip(s) {
+                *d = *gv * *sv;
+                *dsv += *gv * *av;
+            }
+        }
+    }
+}
+
+/// Checks that `v` (a vector) matches the last dimension of `l` (rows of it).
+fn check_rows(l: &Layout, v: usize, what: &str) -> candle_core::Result<()> {
+    if v == 0 || l.dims().last() != Some(&v) {
+        candle_core::bail!("{what}: rows of {:?} against a vector of {v}", l.dims());
+    }
+    Ok(())
+}
+
+/// `x + a · s`, the vector `s` scaling every row of `a` (a block's layer scale and residual),
+/// with its backward.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ScaledResidualTrain;
+
+impl CustomOp3 for ScaledResidualTrain {
+    fn name(&self) -> &'static str {
+        "docir-scaled-residual-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = op_slice(s1, l1, "residual input")?;
+        let a = op_slice(s2, l2, "residual branch")?;
+        let s = op_slice(s3, l3, "layer scale")?;
+        check_rows(l1, s.len(), "scaled residual")?;
+        if l1.dims() != l2.dims() {
+            candle_core::bail!("scaled residual: {:?} against {:?}", l1.dims(), l2.dims());
+        }
+        let mut out = vec![0f32; x.len()];
+        scaled_residual_rows(&mut out, x, a, s);
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        a: &Tensor,
+        s: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let c = s.elem_count();
+        let (da, ds) = with_slices(&[a, g, s], "scaled residual backward", |v| {
+            let (mut da, mut ds) = (vec![0f32; v[0].len()], vec![0f32; c]);
+            scaled_residual_backward(&mut da, &mut ds, v[0], v[1], v[2]);
+            Ok((da, ds))
+        })?;
+        Ok((
+            Some(g.clone()),
+            Some(Tensor::from_vec(da, a.shape(), a.device())?),
+            Some(Tensor::from_vec(ds, s.shape(), s.device())?),
+        ))
+    }
+}
+
+/// `y = x · wᵀ + b` over the rows of `x` (`w` in PyTorch's `[out × in]` layout), with its
+/// backward: one node in candle's graph instead of the reshape, transpose, product and bias
+/// (each of which candle's backward gives a zeroed gradient buffer and an add).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct LinearTrain;
+
+impl CustomOp3 for LinearTrain {
+    fn name(&self) -> &'static str {
+        "docir-linear-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = op_slice(s1, l1, "linear input")?;
+        let w = op_slice(s2, l2, "linear weight")?;
+        let b = op_slice(s3, l3, "linear bias")?;
+        let (out, inp) = l2.shape().dims2()?;
+        check_rows(l1, inp, "linear")?;
+        if b.len() != out {
+            candle_core::bail!("linear: bias {} for {out} outputs", b.len());
+        }
+        let rows = x.len() / inp;
+        let mut y = vec![0f32; rows * out];
+        fill_rows(&mut y, b);
+        matmul(
+            &mut y,
+            out,
+            true,
+            Mat {
+                data: x,
+                rs: inp,
+                cs: 1,
+            },
+            Mat {
+                data: w,
+                rs: 1,
+                cs: inp,
+            },
+            (rows, out, inp),
+            1.0,
+            parallelism(),
+        )?;
+        let mut dims = l1.dims().to_vec();
+        if let Some(d) = dims.last_mut() {
+            *d = out;
+        }
+        Ok((CpuStorage::F32(y), Shape::from(dims)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (out, inp) = w.dims2()?;
+        let (dx, dw, db) = with_slices(&[x, w, g], "linear backward", |s| {
+            let (x, w, g) = (s[0], s[1], s[2]);
+            let rows = x.len() / inp.max(1);
+            let mut dx = vec![0f32; rows * inp];
+            // dx = g · w, dw = gᵀ · x, db = Σ_rows g.
+            matmul(
+                &mut dx,
+                inp,
+                false,
+                Mat {
+                    data: g,
+                    rs: out,
+                    cs: 1,
+                },
+                Mat {
+                    data: w,
+                    rs: inp,
+                    cs: 1,
+                },
+                (rows, inp, out),
+                1.0,
+                parallelism(),
+            )?;
+            let mut dw = vec![0f32; out * inp];
+            matmul(
+                &mut dw,
+                inp,
+                false,
+                Mat {
+                    data: g,
+                    rs: 1,
+                    cs: out,
+                },
+                Mat {
+                    data: x,
+                    rs: inp,
+                    cs: 1,
+                },
+                (out, inp, rows),
+                1.0,
+                parallelism(),
+            )?;
+            let mut db = vec![0f32; out];
+            column_sums(&mut db, g);
+            Ok((dx, dw, db))
+        })?;
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
+            Some(Tensor::from_vec(db, b.shape(), b.device())?),
+        ))
+    }
+}
+
+/// A matrix view (see [`Mat`]).
+fn m(data: &[f32], rs: usize, cs: usize) -> Mat<'_> {
+    Mat { data, rs, cs }
+}
+
+/// Multi-head self-attention from the packed `qkv [b, n, 3c]` (timm's `(3, heads, hd)` order
+/// in the last dimension) to the heads' outputs `[b, n, c]`, `softmax(Q Kᵀ / √hd) V` per
+/// image and head, with its backward (the probabilities recomputed there, as flash attention
+/// does, rather than kept).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AttentionTrain {
+    pub(crate) heads: usize,
+}
+
+impl AttentionTrain {
+    fn dims(&self, l: &[usize]) -> candle_core::Result<(usize, usize, usize)> {
+        match *l {
+            [b, n, c3] if c3 % 3 == 0 && self.heads > 0 && (c3 / 3) % self.heads == 0 => {
+                Ok((b, n, c3 / 3))
+            }
+            _ => candle_core::bail!("attention: qkv {l:?} for {} heads", self.heads),
+        }
+    }
+}
+
+impl CustomOp1 for AttentionTrain {
+    fn name(&self) -> &'static str {
+        "docir-attention-train"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let qkv = op_slice(s, l, "attention qkv")?;
+        let (b, n, c) = self.dims(l.dims())?;
+        let mut out = vec![0f32; b * n * c];
+        attention(&mut out, qkv, b, n, c, self.heads, false)?;
+        Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
+    }
+
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (b, n, c) = self.dims(qkv.dims())?;
+        let heads = self.heads;
+        let hd = c / heads;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let dqkv = with_slices(&[qkv, g], "attention backward", |s| {
+            let (qkv, g) = (s[0], s[1]);
+            if qkv.len() != b * n * 3 * c || g.len() != b * n * c {
+                return Err(extent_error("attention backward"));
+            }
+            let per: Vec<candle_core::Result<[Vec<f32>; 3]>> = (0..b * heads)
+                .into_par_iter()
+                .map(|job| {
+                    let (img, h) = (job / heads, job % heads);
+                    let base = img * n * 3 * c + h * hd;
+                    let (q, k, v) = (&qkv[base..], &qkv[base + c..], &qkv[base + 2 * c..]);
+                    let go = &g[img * n * c + h * hd..];
+                    let none = Parallelism::None;
+                    // P = softmax(scale · Q Kᵀ), recomputed.
+                    let mut p = vec![0f32; n * n];
+                    matmul(
+                        &mut p,
+                        n,
+                        false,
+                        m(q, 3 * c, 1),
+                        m(k, 1, 3 * c),
+                        (n, n, hd),
+                        scale,
+                        none,
+                    )?;
+                    softmax_rows(&mut p, n);
+                    // dV = Pᵀ dO, dP = dO Vᵀ, dS = P ⊙ (dP − rowsum(dP ⊙ P)).
+                    let mut dv = vec![0f32; n * hd];
+                    matmul(
+                        &mut dv,
+                        hd,
+                        false,
+                        m(&p, 1, n),
+                        m(go, c, 1),
+                        (n, hd, n),
+                        1.0,
+                        none,
+                    )?;
+                    let mut dp = vec![0f32; n * n];
+                    matmul(
+                        &mut dp,
+                        n,
+                        false,
+                        m(go, c, 1),
+                        m(v, 1, 3 * c),
+                        (n, n, hd),
+                        1.0,
+                        none,
+                    )?;
+                    let mut ds = vec![0f32; n * n];
+                    softmax_backward_rows(&mut ds, &p, &dp, n);
+                    // dQ = scale · dS K, dK = scale · dSᵀ Q.
+                    let mut dq = vec![0f32; n * hd];
+                    matmul(
+                        &mut dq,
+                        hd,
+                        false,
+                        m(&ds, n, 1),
+                        m(k, 3 * c, 1),
+                        (n, hd, n),
+                        scale,
+                        none,
+                    )?;
+                    let mut dk = vec![0f32; n * hd];
+                    matmul(
+                        &mut dk,
+                        hd,
+                        false,
+                        m(&ds, 1, n),
+                        m(q, 3 * c, 1),
+                        (n, hd, n),
+                        scale,
+                        none,
+                    )?;
+                    Ok([dq, dk, dv])
+                })
+                .collect();
+            let mut dqkv = vec![0f32; b * n * 3 * c];
+            for (job, parts) in per.into_iter().enumerate() {
+                let (img, h) = (job / heads, job % heads);
+                for (part, d) in parts?.iter().enumerate() {
+                    for (t, row) in d.chunks_exact(hd).enumerate() {
+                        let at = (img * n + t) * 3 * c + part * c + h * hd;
+                        dqkv[at..at + hd].copy_from_slice(row);
+                    }
+                }
+            }
+            Ok(dqkv)
+        })?;
+        Ok(Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?))
     }
 }
 

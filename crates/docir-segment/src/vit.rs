@@ -44,6 +44,22 @@ impl Lin {
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, true)
+    }
+
+    /// With `fused`, a layer with a bias that needs a gradient is [`fused::LinearTrain`] (f32
+    /// CPU tensors: one node of the graph), else candle's product and broadcast.
+    pub(crate) fn forward_with(&self, x: &Tensor, fused: bool) -> Result<Tensor> {
+        if let Some(b) = &self.b {
+            let needs_grad = x.track_op() || self.w.track_op() || b.track_op();
+            if fused && needs_grad && cpu_f32(&[x, &self.w, b]) {
+                return Ok(x.contiguous()?.apply_op3(
+                    &self.w.contiguous()?,
+                    b,
+                    fused::LinearTrain,
+                )?);
+            }
+        }
         let dims = x.dims().to_vec();
         let inp = dims[dims.len() - 1];
         let lead = x.elem_count() / inp.max(1);
@@ -77,19 +93,41 @@ impl Norm {
         })
     }
 
-    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// With `fused`, a gradient goes through [`fused::LayerNormTrain`] (one pass each way)
+    /// for f32 CPU tensors, else through candle's formula.
+    pub(crate) fn forward(&self, x: &Tensor, fused: bool) -> Result<Tensor> {
         let needs_grad = x.track_op() || self.w.track_op() || self.b.track_op();
         Ok(if needs_grad {
-            candle_nn::ops::layer_norm_slow(x, &self.w, &self.b, self.eps)?
+            if fused && cpu_f32(&[x, &self.w, &self.b]) {
+                x.contiguous()?.apply_op3(
+                    &self.w,
+                    &self.b,
+                    fused::LayerNormTrain { eps: self.eps },
+                )?
+            } else {
+                candle_nn::ops::layer_norm_slow(x, &self.w, &self.b, self.eps)?
+            }
         } else {
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.w, &self.b, self.eps)?
         })
     }
 }
 
-fn softmax_last(x: &Tensor) -> Result<Tensor> {
+/// Whether every tensor is f32 on the CPU (what the fused ops take).
+fn cpu_f32(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+/// Softmax over the last dimension; a gradient goes through [`fused::SoftmaxLastTrain`] with
+/// `fused` (f32 CPU tensors), else through candle's formula.
+fn softmax_last(x: &Tensor, fused: bool) -> Result<Tensor> {
     Ok(if x.track_op() {
-        candle_nn::ops::softmax(x, D::Minus1)?
+        if fused && cpu_f32(&[x]) {
+            x.contiguous()?.apply_op1(fused::SoftmaxLastTrain)?
+        } else {
+            candle_nn::ops::softmax(x, D::Minus1)?
+        }
     } else {
         candle_nn::ops::softmax_last_dim(&x.contiguous()?)?
     })
@@ -135,21 +173,26 @@ impl Block {
         })
     }
 
-    fn attention(&self, x: &Tensor) -> Result<Tensor> {
+    fn attention(&self, x: &Tensor, fused: bool) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let hd = c / self.heads;
-        let qkv = self
-            .qkv
-            .forward(x)?
+        let qkv = self.qkv.forward_with(x, fused)?;
+        if fused && qkv.track_op() && cpu_f32(&[&qkv]) {
+            let y = qkv
+                .contiguous()?
+                .apply_op1(fused::AttentionTrain { heads: self.heads })?;
+            return self.proj.forward_with(&y, fused);
+        }
+        let qkv = qkv
             .reshape((b, n, 3, self.heads, hd))?
             .permute((2, 0, 3, 1, 4))?;
         let scale = 1.0 / (hd as f64).sqrt();
         let q = (qkv.i(0)?.contiguous()? * scale)?;
         let k = qkv.i(1)?.contiguous()?;
         let v = qkv.i(2)?.contiguous()?;
-        let att = softmax_last(&q.matmul(&k.t()?)?)?;
+        let att = softmax_last(&q.matmul(&k.t()?)?, fused)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
-        self.proj.forward(&y)
+        self.proj.forward_with(&y, fused)
     }
 
     fn forward(&self, x: &Tensor, fused: bool, bf16: bool) -> Result<Tensor> {
@@ -158,13 +201,18 @@ impl Block {
                 return Ok(y);
             }
         }
-        let a = self.attention(&self.norm1.forward(x)?)?;
-        let x = (x + a.broadcast_mul(&self.ls1)?)?;
-        let m = self.fc2.forward(&gelu_erf(
-            &self.fc1.forward(&self.norm2.forward(&x)?)?,
+        let a = self.attention(&self.norm1.forward(x, fused)?, fused)?;
+        let x = scaled_residual(x, &a, &self.ls1, fused)?;
+        let m = self.fc2.forward_with(
+            &gelu_erf(
+                &self
+                    .fc1
+                    .forward_with(&self.norm2.forward(&x, fused)?, fused)?,
+                fused,
+            )?,
             fused,
-        )?)?;
-        Ok((&x + m.broadcast_mul(&self.ls2)?)?)
+        )?;
+        scaled_residual(&x, &m, &self.ls2, fused)
     }
 
     /// The whole block in [`fused::block_forward`] when the input and every parameter are
@@ -278,16 +326,30 @@ impl Block {
     }
 }
 
-/// The erf GELU: [`fused::GeluErf`] (one vectorised pass) for contiguous f32 CPU tensors that
-/// need no gradient when `fast`, candle's `gelu_erf` otherwise.
+/// `x + a · ls` (layer scale, residual): [`fused::ScaledResidualTrain`] with `fused` when a
+/// gradient is needed (f32 CPU tensors), candle's broadcast otherwise.
+fn scaled_residual(x: &Tensor, a: &Tensor, ls: &Tensor, fused: bool) -> Result<Tensor> {
+    let needs_grad = x.track_op() || a.track_op() || ls.track_op();
+    Ok(if fused && needs_grad && cpu_f32(&[x, a, ls]) {
+        x.contiguous()?
+            .apply_op3(&a.contiguous()?, ls, fused::ScaledResidualTrain)?
+    } else {
+        (x + a.broadcast_mul(ls)?)?
+    })
+}
+
+/// The erf GELU: with `fast`, for f32 CPU tensors, [`fused::GeluErf`] (one vectorised pass)
+/// or, when a gradient is needed, [`fused::GeluErfTrain`]; candle's `gelu_erf` otherwise.
 fn gelu_erf(x: &Tensor, fast: bool) -> Result<Tensor> {
-    Ok(
-        if fast && !x.track_op() && x.device().is_cpu() && x.dtype() == DType::F32 {
-            x.contiguous()?.apply_op1_no_bwd(&fused::GeluErf)?
+    Ok(if fast && cpu_f32(&[x]) {
+        if x.track_op() {
+            x.contiguous()?.apply_op1(fused::GeluErfTrain)?
         } else {
-            x.gelu_erf()?
-        },
-    )
+            x.contiguous()?.apply_op1_no_bwd(&fused::GeluErf)?
+        }
+    } else {
+        x.gelu_erf()?
+    })
 }
 
 /// The DINOv2 vision transformer: patch embedding, class token, interpolated position
@@ -497,7 +559,7 @@ impl Vit {
                 "{n} tokens do not make a {rows}x{cols} grid plus a class token"
             )));
         }
-        let x = self.norm.forward(block_out)?;
+        let x = self.norm.forward(block_out, self.fused)?;
         Ok(x.i((.., 1.., ..))?.reshape((b, rows, cols, d))?)
     }
 
@@ -696,7 +758,7 @@ mod fused_tests {
         let q = (t.i(0).unwrap().contiguous().unwrap() * scale).unwrap();
         let kk = t.i(1).unwrap().contiguous().unwrap();
         let v = t.i(2).unwrap().contiguous().unwrap();
-        let att = softmax_last(&q.matmul(&kk.t().unwrap()).unwrap()).unwrap();
+        let att = softmax_last(&q.matmul(&kk.t().unwrap()).unwrap(), true).unwrap();
         let want = att
             .matmul(&v)
             .unwrap()
@@ -766,6 +828,92 @@ mod fused_tests {
         let e = max_rel(&a[0], &b[0]);
         // Twelve blocks of bf16-rounded inputs: percent-level, never more.
         assert!(e > 0.0 && e < 0.05, "relative difference {e}");
+    }
+
+    /// The fused training ops (layer norm, softmax, GELU with their backwards) give the values
+    /// and gradients of candle's formulas: each op on its own, and a ViT whose last block and
+    /// final norm are trained, to float rounding.
+    #[test]
+    fn training_ops_match_candle_gradients() {
+        let var = |shape: &[usize], std: f32, seed: u64| {
+            candle_core::Var::from_tensor(&randn(shape, std, seed)).unwrap()
+        };
+        let probe = |t: &Tensor, seed: u64| randn(t.dims(), 1.0, seed);
+        // Each op: loss = Σ probe · op(x); gradients of x (and of the norm's weight and bias).
+        let (x, w, b) = (
+            var(&[6, 5, 40], 2.0, 1),
+            var(&[40], 1.0, 2),
+            var(&[40], 1.0, 3),
+        );
+        let norm = Norm {
+            w: w.as_tensor().clone(),
+            b: b.as_tensor().clone(),
+            eps: 1e-6,
+        };
+        type Op<'a> = Box<dyn Fn(&Tensor, bool) -> Result<Tensor> + 'a>;
+        let cases: [(&str, Op<'_>); 3] = [
+            ("layer norm", Box::new(|x, f| norm.forward(x, f))),
+            ("softmax", Box::new(softmax_last)),
+            ("gelu", Box::new(gelu_erf)),
+        ];
+        for (name, op) in &cases {
+            let run = |fused: bool| {
+                let y = op(x.as_tensor(), fused).unwrap();
+                let g = (&y * probe(&y, 4))
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                (y, g)
+            };
+            let ((yf, gf), (ys, gs)) = (run(true), run(false));
+            assert!(max_rel(&yf, &ys) < 1e-5, "{name}: values differ");
+            for (what, v) in [("input", &x), ("weight", &w), ("bias", &b)] {
+                match (gf.get(v.as_tensor()), gs.get(v.as_tensor())) {
+                    (Some(a), Some(c)) => {
+                        let e = max_rel(a, c);
+                        assert!(e < 1e-4, "{name}: {what} gradient differs by {e}");
+                    }
+                    (None, None) => {}
+                    _ => panic!("{name}: {what} gradient on one path only"),
+                }
+            }
+        }
+        // A ViT with its last block and final norm trained, as fine-tuning runs it.
+        let cfg = VitConfig::deploy_small();
+        let mut map = randomised_params(&cfg);
+        let last = format!("blocks.{}.", cfg.depth - 1);
+        let mut vars = Vec::new();
+        for (name, t) in map.iter_mut() {
+            if name.starts_with(&last) || name.starts_with("norm.") {
+                let v = candle_core::Var::from_tensor(t).unwrap();
+                *t = v.as_tensor().clone();
+                vars.push((name.clone(), v));
+            }
+        }
+        let img = randn(&[2, 3, 32, 32], 1.0, 12);
+        let run = |fused: bool| {
+            let vit = Vit::new(&cfg, &map).unwrap().with_fused_kernels(fused);
+            let f = vit.features(&img, &[cfg.depth - 1]).unwrap();
+            let g = (&f[0] * probe(&f[0], 13))
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (f, g)
+        };
+        let ((ff, gf), (fs, gs)) = (run(true), run(false));
+        assert!(max_rel(&ff[0], &fs[0]) < 1e-5);
+        assert!(vars.len() > 10);
+        for (name, v) in &vars {
+            let e = max_rel(
+                gf.get(v.as_tensor()).unwrap(),
+                gs.get(v.as_tensor()).unwrap(),
+            );
+            assert!(e < 1e-4, "{name}: gradient differs by {e}");
+        }
     }
 
     #[test]
