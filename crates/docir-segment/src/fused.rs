@@ -169,6 +169,46 @@ fn max(x: &[f32]) -> f32 {
     m
 }
 
+/// Mean and `1/√(variance + eps)` of a non-empty row, the variance in a second pass over the
+/// row (vectorised).
+#[inline(always)]
+fn mean_rstd(s: &[f32], eps: f32) -> (f32, f32) {
+    let c = s.len() as f32;
+    let mean = sum(s) / c;
+    let mut acc = [0f32; LANES];
+    let mut chunks = s.chunks_exact(LANES);
+    for ch in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(ch) {
+            let t = *v - mean;
+            *a += t * t;
+        }
+    }
+    let mut var: f32 = acc.iter().sum();
+    for v in chunks.remainder() {
+        let t = *v - mean;
+        var += t * t;
+    }
+    (mean, 1.0 / (var / c + eps).sqrt())
+}
+
+/// `Σ a·b` over two slices of the same length, 16 partial sums (vectorised).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let mut ac = a.chunks_exact(LANES);
+    let mut bc = b.chunks_exact(LANES);
+    for (x, y) in (&mut ac).zip(&mut bc) {
+        for ((o, p), q) in acc.iter_mut().zip(x).zip(y) {
+            *o += *p * *q;
+        }
+    }
+    let mut s: f32 = acc.iter().sum();
+    for (p, q) in ac.remainder().iter().zip(bc.remainder()) {
+        s += *p * *q;
+    }
+    s
+}
+
 dispatch! {
     fn gelu_in_place(x: &mut [f32]) {
         for v in x.iter_mut() {
@@ -192,21 +232,7 @@ dispatch! {
             return;
         }
         for (d, s) in dst.chunks_exact_mut(c).zip(src.chunks_exact(c)) {
-            let mean = sum(s) / c as f32;
-            let mut acc = [0f32; LANES];
-            let mut chunks = s.chunks_exact(LANES);
-            for ch in &mut chunks {
-                for (a, v) in acc.iter_mut().zip(ch) {
-                    let t = *v - mean;
-                    *a += t * t;
-                }
-            }
-            let mut var: f32 = acc.iter().sum();
-            for v in chunks.remainder() {
-                let t = *v - mean;
-                var += t * t;
-            }
-            let inv = 1.0 / (var / c as f32 + eps).sqrt();
+            let (mean, inv) = mean_rstd(s, eps);
             for (((o, v), w), b) in d.iter_mut().zip(s).zip(w).zip(b) {
                 *o = (*v - mean) * inv * *w + *b;
             }
@@ -874,38 +900,12 @@ dispatch! {
         let mut d = vec![0f32; c];
         let mut xh = vec![0f32; c];
         for ((dxr, xr), gr) in dx.chunks_exact_mut(c).zip(x.chunks_exact(c)).zip(g.chunks_exact(c)) {
-            let mean = sum(xr) / c as f32;
-            let mut acc = [0f32; LANES];
-            let mut chunks = xr.chunks_exact(LANES);
-            for ch in &mut chunks {
-                for (a, v) in acc.iter_mut().zip(ch) {
-                    let t = *v - mean;
-                    *a += t * t;
-                }
-            }
-            let mut var: f32 = acc.iter().sum();
-            for v in chunks.remainder() {
-                let t = *v - mean;
-                var += t * t;
-            }
-            let r = 1.0 / (var / c as f32 + eps).sqrt();
+            let (mean, r) = mean_rstd(xr, eps);
             for ((((xhv, dv), xv), gv), wv) in xh.iter_mut().zip(d.iter_mut()).zip(xr).zip(gr).zip(w) {
                 *xhv = (*xv - mean) * r;
                 *dv = *gv * *wv;
             }
-            let mut dot = [0f32; LANES];
-            let mut dc = d.chunks_exact(LANES);
-            let mut xc = xh.chunks_exact(LANES);
-            for (a, b) in (&mut dc).zip(&mut xc) {
-                for ((o, p), q) in dot.iter_mut().zip(a).zip(b) {
-                    *o += *p * *q;
-                }
-            }
-            let mut dxh: f32 = dot.iter().sum();
-            for (p, q) in dc.remainder().iter().zip(xc.remainder()) {
-                dxh += *p * *q;
-            }
-            let (md, mdx) = (sum(&d) / c as f32, dxh / c as f32);
+            let (md, mdx) = (sum(&d) / c as f32, dot(&d, &xh) / c as f32);
             for ((o, dv), xhv) in dxr.iter_mut().zip(&d).zip(&xh) {
                 *o = r * (*dv - md - *xhv * mdx);
             }
@@ -924,20 +924,9 @@ dispatch! {
             return;
         }
         for ((dr, yr), gr) in dx.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
-            let mut acc = [0f32; LANES];
-            let mut yc = yr.chunks_exact(LANES);
-            let mut gc = gr.chunks_exact(LANES);
-            for (a, b) in (&mut yc).zip(&mut gc) {
-                for ((o, p), q) in acc.iter_mut().zip(a).zip(b) {
-                    *o += *p * *q;
-                }
-            }
-            let mut dot: f32 = acc.iter().sum();
-            for (p, q) in yc.remainder().iter().zip(gc.remainder()) {
-                dot += *p * *q;
-            }
+            let yg = dot(yr, gr);
             for ((o, yv), gv) in dr.iter_mut().zip(yr).zip(gr) {
-                *o = *yv * (*gv - dot);
+                *o = *yv * (*gv - yg);
             }
         }
     }

@@ -122,41 +122,26 @@ fn u8_to_f32_append(out: &mut Vec<f32>, src: &[u8], scale: f32) {
     unsafe { out.set_len(start + src.len()) };
 }
 
-/// The loop of [`u8_to_f32_append`] compiled for AVX-512 (the same values, bit for bit).
-#[cfg(target_arch = "x86_64")]
-fn u8_to_f32_avx512_uninit(
-    _cpu: Avx512,
-    dst: &mut [core::mem::MaybeUninit<f32>],
-    src: &[u8],
-    scale: f32,
-) {
-    #[target_feature(enable = "avx512f")]
-    fn convert(dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
-        for (d, s) in dst.iter_mut().zip(src) {
-            d.write(f32::from(*s) * scale);
+/// The loop of [`u8_to_f32_append`] compiled for a wider instruction set (the same values,
+/// bit for bit), callable only with the proof that the CPU has it.
+macro_rules! u8_to_f32_for {
+    ($name:ident, $proof:ty, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        fn $name(_cpu: $proof, dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
+            #[target_feature(enable = $features)]
+            fn convert(dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
+                for (d, s) in dst.iter_mut().zip(src) {
+                    d.write(f32::from(*s) * scale);
+                }
+            }
+            // SAFETY: the proof type exists only where run-time detection found the features.
+            unsafe { convert(dst, src, scale) }
         }
-    }
-    // SAFETY: an `Avx512` exists only where the CPU has AVX-512F.
-    unsafe { convert(dst, src, scale) }
+    };
 }
 
-/// The loop of [`u8_to_f32_append`] compiled for AVX2 (the same values, bit for bit).
-#[cfg(target_arch = "x86_64")]
-fn u8_to_f32_avx2_uninit(
-    _cpu: Avx2Fma,
-    dst: &mut [core::mem::MaybeUninit<f32>],
-    src: &[u8],
-    scale: f32,
-) {
-    #[target_feature(enable = "avx2")]
-    fn convert(dst: &mut [core::mem::MaybeUninit<f32>], src: &[u8], scale: f32) {
-        for (d, s) in dst.iter_mut().zip(src) {
-            d.write(f32::from(*s) * scale);
-        }
-    }
-    // SAFETY: an `Avx2Fma` exists only where the CPU has AVX2.
-    unsafe { convert(dst, src, scale) }
-}
+u8_to_f32_for!(u8_to_f32_avx512_uninit, Avx512, "avx512f");
+u8_to_f32_for!(u8_to_f32_avx2_uninit, Avx2Fma, "avx2");
 
 /// Floats per vector of the kernel.
 const LANES: usize = 16;
