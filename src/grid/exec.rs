@@ -130,7 +130,26 @@ pub fn run_job(
         }
     }
     match job {
-        Job::Train(k) => train(spec, job, k, device, log),
+        Job::Train(k) => {
+            // A run that ends still rising below `budget.extend.until` goes on at once, one
+            // extension step at a time: one `grid job` (a pool worker, a Slurm array task)
+            // trains its run to the final budget.
+            let mut last = None;
+            loop {
+                let out = train(spec, job, k, device, log)?;
+                if !matches!(out, JobOutcome::Finished) || spec.is_done(job) {
+                    return Ok(out);
+                }
+                let steps = read_result(&spec.run_dir(k)).ok().map(|r| r.env_steps);
+                if steps.is_none() || steps == last {
+                    return Err(job_err(
+                        job,
+                        "finished short of its budget, without progress",
+                    ));
+                }
+                last = steps;
+            }
+        }
         Job::Bank(c) => bank(spec, job, c, device, log),
     }
 }

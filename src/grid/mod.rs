@@ -1513,6 +1513,41 @@ time = "01:00:00"
         fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// A job whose run ends still rising is continued by the same job up to the extension's
+    /// maximum (the pool once took such a run's exit for a failure, and a Slurm task never
+    /// came back to it).
+    #[test]
+    fn one_job_trains_through_its_extensions() {
+        let dir = std::env::temp_dir().join(format!("docir-grid-extend-{}", std::process::id()));
+        let mut spec = smoke();
+        spec.out = dir.clone();
+        let k = spec.runs()[0];
+        let batch = spec.batch_of(&k);
+        // One rollout, then one extension of one more: always "rising" (the step is longer
+        // than the run) below an `until` of 1.
+        spec.budget.pick = batch;
+        let base = spec.base_budget(&k);
+        spec.budget.extend = Some(Extend {
+            until: 1.0,
+            step: 2 * batch,
+            pick_max: 2 * batch,
+            place_max: spec.budget.place,
+        });
+        spec.validate().unwrap();
+        let mut lines = Vec::new();
+        let out = exec::run_job(&spec, &Job::Train(k), &candle_core::Device::Cpu, &mut |l| {
+            lines.push(l.to_string())
+        })
+        .unwrap();
+        assert!(matches!(out, exec::JobOutcome::Finished));
+        let r = read_result(&spec.run_dir(&k)).unwrap();
+        assert_eq!(base, batch);
+        assert_eq!(r.env_steps, 2 * batch, "stopped short of the extension");
+        assert!(spec.is_done(&Job::Train(k)));
+        assert!(lines.iter().any(|l| l.contains("extended")), "{lines:?}");
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn a_run_still_rising_below_until_is_extended_up_to_its_maximum() {
         let mut spec = smoke();
