@@ -270,6 +270,24 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     for j in &jobs {
         assert!(spec.is_done(j), "{j} not restored");
     }
+    // Its figures come from the archived curves (there are no metrics in the run directories).
+    let fresh = dir.join("results-fresh");
+    let collect = Command::new(grid_bin())
+        .args(["collect", "--spec"])
+        .arg(&spec_path)
+        .arg("--out")
+        .arg(&fresh)
+        .output()
+        .unwrap();
+    assert!(collect.status.success());
+    for cell in ["pick-varying-2c1p", "place-varying-2c1p"] {
+        let png = fresh.join("smoke/curves").join(format!("{cell}.png"));
+        assert!(
+            std::fs::metadata(&png).is_ok_and(|m| m.len() > 1000),
+            "{} not drawn from the archive",
+            png.display()
+        );
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -1069,6 +1069,50 @@ fn archived_result(spec: &GridSpec, k: &RunKey) -> PathBuf {
         .join(format!("{}.json", k.rel_dir().display()))
 }
 
+/// A finished run's learning curve in the archive (`<results>/<name>/curves-data/<run>.csv`):
+/// the columns the figures plot, so a fresh checkout's `grid collect` draws every finished run
+/// without its run directory.
+fn archived_curve(spec: &GridSpec, k: &RunKey) -> PathBuf {
+    archive_dir(spec)
+        .join("curves-data")
+        .join(format!("{}.csv", k.rel_dir().display()))
+}
+
+/// The columns of a run's metrics that [`curves`] plots.
+const CURVE_COLUMNS: [&str; 3] = ["global_step", "charts/success_rate", "eval/success_rate"];
+
+/// `rows` (one continuous run) as a CSV of [`CURVE_COLUMNS`].
+fn curve_csv(rows: &[docir_policy::ppo::Metrics]) -> String {
+    let mut out = CURVE_COLUMNS.join(",");
+    out.push('\n');
+    for r in rows {
+        let cells: Vec<String> = CURVE_COLUMNS
+            .iter()
+            .map(|c| r.get(*c).map_or(String::new(), |v| v.to_string()))
+            .collect();
+        out.push_str(&cells.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// The rows of a run's own `metrics.csv` when it was trained for `k` (its reward), as one
+/// continuous run; `None` when there is none.
+fn run_curve(
+    spec: &GridSpec,
+    k: &RunKey,
+) -> Result<Option<Vec<docir_policy::ppo::Metrics>>, GridError> {
+    let path = spec.run_dir(k).join("metrics.csv");
+    // A run trained with another reward is not the table's (it is set aside when the pool
+    // reaches it): left out of the figure as it is of the table.
+    let trained = exec::trained_reward(&spec.run_dir(k).join("run.json"));
+    if !path.exists() || trained.as_deref() != Some(k.reward()) {
+        return Ok(None);
+    }
+    let m = docir_policy::metrics::read_metrics(&path).map_err(|e| io_err(&path, e))?;
+    Ok(Some(docir_policy::metrics::dedup_resumed(&m)))
+}
+
 fn archived_bank(spec: &GridSpec, c: &Cell) -> PathBuf {
     archive_dir(spec)
         .join("banks")
@@ -1086,6 +1130,9 @@ pub fn archive(spec: &GridSpec) -> Result<(usize, usize), GridError> {
         if let RunState::Done(r) = run_state(spec, &k) {
             let text = serde_json::to_string_pretty(&*r).map_err(|e| io_err(&spec.out, e))?;
             write_atomic(&archived_result(spec, &k), text.as_bytes())?;
+            if let Some(rows) = run_curve(spec, &k)? {
+                write_atomic(&archived_curve(spec, &k), curve_csv(&rows).as_bytes())?;
+            }
             runs += 1;
         }
     }
@@ -1157,14 +1204,22 @@ pub fn curves(spec: &GridSpec, dir: &Path) -> Result<Vec<PathBuf>, GridError> {
     for c in cells {
         let mut rows: Vec<(String, usize, Vec<docir_policy::ppo::Metrics>)> = Vec::new();
         for k in spec.runs().into_iter().filter(|k| k.cell() == c) {
-            let path = spec.run_dir(&k).join("metrics.csv");
-            // A run trained with another reward is not the table's (it is set aside when the
-            // pool reaches it): left out of the figure as it is of the table.
-            let trained = exec::trained_reward(&spec.run_dir(&k).join("run.json"));
-            if !path.exists() || trained.as_deref() != Some(k.reward()) {
-                continue;
-            }
-            let m = docir_policy::metrics::read_metrics(&path).map_err(|e| io_err(&path, e))?;
+            // The run's own metrics, else (a fresh checkout) the archived curve of a run whose
+            // archived result is its own.
+            let archived = archived_curve(spec, &k);
+            let m = match run_curve(spec, &k)? {
+                Some(m) => m,
+                None if archived.exists()
+                    && fs::read_to_string(archived_result(spec, &k))
+                        .ok()
+                        .and_then(|t| serde_json::from_str::<RunResult>(&t).ok())
+                        .is_some_and(|r| r.matches(&k)) =>
+                {
+                    docir_policy::metrics::read_metrics(&archived)
+                        .map_err(|e| io_err(&archived, e))?
+                }
+                None => continue,
+            };
             let group = spec
                 .methods
                 .iter()
