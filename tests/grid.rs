@@ -20,6 +20,22 @@ fn grid_bin() -> PathBuf {
     example("grid")
 }
 
+/// `grid collect --spec SPEC --out OUT`, which must succeed.
+fn collect_into(spec: &std::path::Path, out: &std::path::Path) {
+    let collect = Command::new(grid_bin())
+        .args(["collect", "--spec"])
+        .arg(spec)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        collect.status.success(),
+        "{}",
+        String::from_utf8_lossy(&collect.stderr)
+    );
+}
+
 #[test]
 fn the_committed_specs_are_the_papers_grid_and_a_smoke_grid() {
     let t = GridSpec::load(&repo().join("grids/table1.toml")).unwrap();
@@ -223,14 +239,7 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     let summary: serde_json::Value = serde_json::from_str(last.lines().last().unwrap()).unwrap();
     assert_eq!(summary["done"], 2);
     let table = dir.join("results");
-    let collect = Command::new(grid_bin())
-        .args(["collect", "--spec"])
-        .arg(&spec_path)
-        .arg("--out")
-        .arg(&table)
-        .output()
-        .unwrap();
-    assert!(collect.status.success());
+    collect_into(&spec_path, &table);
     let csv = std::fs::read_to_string(table.join("smoke.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
     assert_eq!(rows.len(), 3, "{csv}");
@@ -272,14 +281,7 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
     }
     // Its figures come from the archived curves (there are no metrics in the run directories).
     let fresh = dir.join("results-fresh");
-    let collect = Command::new(grid_bin())
-        .args(["collect", "--spec"])
-        .arg(&spec_path)
-        .arg("--out")
-        .arg(&fresh)
-        .output()
-        .unwrap();
-    assert!(collect.status.success());
+    collect_into(&spec_path, &fresh);
     for cell in ["pick-varying-2c1p", "place-varying-2c1p"] {
         let png = fresh.join("smoke/curves").join(format!("{cell}.png"));
         assert!(
