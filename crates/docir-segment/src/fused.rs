@@ -864,6 +864,11 @@ fn op_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Resul
     v.get(a..e).ok_or_else(|| extent_error(what))
 }
 
+/// `v` as a tensor of `t`'s shape on `t`'s device (a gradient of `t`).
+fn like(v: Vec<f32>, t: &Tensor) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(v, t.shape(), t.device())
+}
+
 /// Runs `f` on the contiguous f32 CPU data of `ts` (made contiguous first where needed).
 fn with_slices<R>(
     ts: &[&Tensor],
@@ -995,38 +1000,7 @@ impl CustomOp3 for LayerNormTrain {
             layer_norm_backward_rows(&mut dx, &mut dw, &mut db, s[0], s[1], s[2], self.eps);
             Ok((dx, dw, db))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
-            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
-            Some(Tensor::from_vec(db, w.shape(), w.device())?),
-        ))
-    }
-}
-
-/// Softmax over the last dimension, with its backward.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct SoftmaxLastTrain;
-
-impl CustomOp1 for SoftmaxLastTrain {
-    fn name(&self) -> &'static str {
-        "docir-softmax-train"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = op_slice(s, l, "softmax input")?;
-        let mut out = x.to_vec();
-        softmax_rows(&mut out, l.dims().last().copied().unwrap_or(0));
-        Ok((CpuStorage::F32(out), l.shape().clone()))
-    }
-
-    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let n = y.dims().last().copied().unwrap_or(0);
-        let dx = with_slices(&[y, g], "softmax backward", |s| {
-            let mut dx = vec![0f32; s[0].len()];
-            softmax_backward_rows(&mut dx, s[0], s[1], n);
-            Ok(dx)
-        })?;
-        Ok(Some(Tensor::from_vec(dx, y.shape(), y.device())?))
+        Ok((Some(like(dx, x)?), Some(like(dw, w)?), Some(like(db, w)?)))
     }
 }
 
@@ -1049,7 +1023,7 @@ impl CustomOp1 for GeluErfTrain {
             gelu_backward_into(&mut dx, s[0], s[1]);
             Ok(dx)
         })?;
-        Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
+        Ok(Some(like(dx, x)?))
     }
 }
 
@@ -1151,11 +1125,7 @@ impl CustomOp3 for ScaledResidualTrain {
             scaled_residual_backward(&mut da, &mut ds, v[0], v[1], v[2]);
             Ok((da, ds))
         })?;
-        Ok((
-            Some(g.clone()),
-            Some(Tensor::from_vec(da, a.shape(), a.device())?),
-            Some(Tensor::from_vec(ds, s.shape(), s.device())?),
-        ))
+        Ok((Some(g.clone()), Some(like(da, a)?), Some(like(ds, s)?)))
     }
 }
 
@@ -1270,11 +1240,7 @@ impl CustomOp3 for LinearTrain {
             column_sums(&mut db, g);
             Ok((dx, dw, db))
         })?;
-        Ok((
-            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
-            Some(Tensor::from_vec(dw, w.shape(), w.device())?),
-            Some(Tensor::from_vec(db, b.shape(), b.device())?),
-        ))
+        Ok((Some(like(dx, x)?), Some(like(dw, w)?), Some(like(db, b)?)))
     }
 }
 
@@ -1410,7 +1376,7 @@ impl CustomOp1 for AttentionTrain {
             }
             Ok(dqkv)
         })?;
-        Ok(Some(Tensor::from_vec(dqkv, qkv.shape(), qkv.device())?))
+        Ok(Some(like(dqkv, qkv)?))
     }
 }
 

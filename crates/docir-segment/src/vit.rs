@@ -119,15 +119,9 @@ fn cpu_f32(ts: &[&Tensor]) -> bool {
         .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
 }
 
-/// Softmax over the last dimension; a gradient goes through [`fused::SoftmaxLastTrain`] with
-/// `fused` (f32 CPU tensors), else through candle's formula.
-fn softmax_last(x: &Tensor, fused: bool) -> Result<Tensor> {
+fn softmax_last(x: &Tensor) -> Result<Tensor> {
     Ok(if x.track_op() {
-        if fused && cpu_f32(&[x]) {
-            x.contiguous()?.apply_op1(fused::SoftmaxLastTrain)?
-        } else {
-            candle_nn::ops::softmax(x, D::Minus1)?
-        }
+        candle_nn::ops::softmax(x, D::Minus1)?
     } else {
         candle_nn::ops::softmax_last_dim(&x.contiguous()?)?
     })
@@ -190,7 +184,7 @@ impl Block {
         let q = (qkv.i(0)?.contiguous()? * scale)?;
         let k = qkv.i(1)?.contiguous()?;
         let v = qkv.i(2)?.contiguous()?;
-        let att = softmax_last(&q.matmul(&k.t()?)?, fused)?;
+        let att = softmax_last(&q.matmul(&k.t()?)?)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
         self.proj.forward_with(&y, fused)
     }
@@ -758,7 +752,7 @@ mod fused_tests {
         let q = (t.i(0).unwrap().contiguous().unwrap() * scale).unwrap();
         let kk = t.i(1).unwrap().contiguous().unwrap();
         let v = t.i(2).unwrap().contiguous().unwrap();
-        let att = softmax_last(&q.matmul(&kk.t().unwrap()).unwrap(), true).unwrap();
+        let att = softmax_last(&q.matmul(&kk.t().unwrap()).unwrap()).unwrap();
         let want = att
             .matmul(&v)
             .unwrap()
@@ -830,7 +824,7 @@ mod fused_tests {
         assert!(e > 0.0 && e < 0.05, "relative difference {e}");
     }
 
-    /// The fused training ops (layer norm, softmax, GELU with their backwards) give the values
+    /// The fused training ops (layer norm and GELU with their backwards) give the values
     /// and gradients of candle's formulas: each op on its own, and a ViT whose last block and
     /// final norm are trained, to float rounding.
     #[test]
@@ -851,9 +845,8 @@ mod fused_tests {
             eps: 1e-6,
         };
         type Op<'a> = Box<dyn Fn(&Tensor, bool) -> Result<Tensor> + 'a>;
-        let cases: [(&str, Op<'_>); 3] = [
+        let cases: [(&str, Op<'_>); 2] = [
             ("layer norm", Box::new(|x, f| norm.forward(x, f))),
-            ("softmax", Box::new(softmax_last)),
             ("gelu", Box::new(gelu_erf)),
         ];
         for (name, op) in &cases {
