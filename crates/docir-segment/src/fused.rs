@@ -369,12 +369,15 @@ pub(crate) enum Weight<'a> {
     /// Rounded to bf16 and packed for AMX tiles ([`crate::amx`]); the product then runs in
     /// bf16 with f32 sums.
     Bf16(&'a crate::amx::PackedBf16),
+    /// Packed in f32 panels for the AVX2 kernel ([`crate::panels`]), with the transpose for
+    /// products of more rows than that kernel takes.
+    Panels(&'a crate::panels::PackedF32, &'a [f32]),
 }
 
 impl Weight<'_> {
     fn len(&self) -> usize {
         match self {
-            Weight::Torch(w) | Weight::Transposed(w) => w.len(),
+            Weight::Torch(w) | Weight::Transposed(w) | Weight::Panels(_, w) => w.len(),
             Weight::Bf16(p) => p.k() * p.n(),
         }
     }
@@ -401,13 +404,23 @@ fn linear(
         return crate::amx::linear(dst, x, p, bias.is_some(), threads)
             .map_err(candle_core::Error::Msg);
     }
+    if let Weight::Panels(p, _) = w {
+        if p.inp() != inp || p.out() != out {
+            return Err(extent_error("panel weight"));
+        }
+        if rows <= crate::panels::MAX_ROWS {
+            let threads = candle_core::utils::get_num_threads();
+            return crate::panels::linear(dst, x, p, bias.is_some(), threads)
+                .map_err(candle_core::Error::Msg);
+        }
+    }
     let rhs = match w {
         Weight::Torch(data) => Mat {
             data,
             rs: 1,
             cs: inp,
         },
-        Weight::Transposed(data) => Mat {
+        Weight::Transposed(data) | Weight::Panels(_, data) => Mat {
             data,
             rs: out,
             cs: 1,
@@ -678,6 +691,28 @@ pub(crate) fn conv3x3(
     // The taps of the last padded position reach 2·pw + 2 pixels past it.
     let mut padded = vec![0f32; (m + 2 * pw + 2) * cin];
     pad_parts(&mut padded, parts, (b, h, w), |d, s| d.copy_from_slice(s));
+    if out.is_multiple_of(16) && crate::panels::available() {
+        // All nine taps in one pass of the panel kernel: row o's input is the three runs of
+        // 3·cin values (one per kernel row) at o, o + pw, o + 2·pw, in (ky, kx, in) order.
+        let mut wk = vec![0f32; out * 9 * cin];
+        for o in 0..out {
+            for ci in 0..cin {
+                for t in 0..9 {
+                    wk[(o * 9 + t) * cin + ci] = weight[(o * cin + ci) * 9 + t];
+                }
+            }
+        }
+        if let Some(p) = crate::panels::PackedF32::pack(&wk, 9 * cin, out) {
+            let mut acc = vec![0f32; m * out];
+            fill_rows(&mut acc, bias);
+            let segs = [0, pw * cin, 2 * pw * cin];
+            let threads = candle_core::utils::get_num_threads();
+            crate::panels::rows_product(&mut acc, &padded, (m, cin), &segs, &p, true, threads)
+                .map_err(candle_core::Error::Msg)?;
+            unpad_out(dst, &acc, (b, h, w), relu);
+            return Ok(());
+        }
+    }
     // [ky][kx][in][out], so the rows of kernel row ky are one contiguous (3·cin × out) block.
     let mut wt = vec![0f32; 9 * cin * out];
     for o in 0..out {

@@ -12,6 +12,7 @@ mod head;
 mod interp;
 mod metrics;
 mod model;
+mod panels;
 #[cfg(feature = "sim")]
 pub mod sim_export;
 mod train;

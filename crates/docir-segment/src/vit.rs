@@ -145,6 +145,9 @@ struct Block {
     /// The same four weights packed in bf16 for AMX ([`crate::amx`]), made at the first
     /// forward that asks for bf16 products; `None` if they could not be made.
     weights_bf16: OnceLock<Option<[crate::amx::PackedBf16; 4]>>,
+    /// The same four weights in f32 panels for the AVX2 kernel ([`crate::panels`]), made at
+    /// the first fused forward on a CPU that takes it; `None` if they could not be made.
+    weights_panels: OnceLock<Option<[crate::panels::PackedF32; 4]>>,
 }
 
 impl Block {
@@ -164,6 +167,7 @@ impl Block {
             heads: cfg.num_heads,
             weights_t: OnceLock::new(),
             weights_bf16: OnceLock::new(),
+            weights_panels: OnceLock::new(),
         })
     }
 
@@ -261,13 +265,6 @@ impl Block {
             }
         }
         let transposed = wt.is_some();
-        let weight = |w| {
-            if transposed {
-                fused::Weight::Transposed(w)
-            } else {
-                fused::Weight::Torch(w)
-            }
-        };
         let packed = if bf16 && crate::amx::available() {
             self.weights_bf16
                 .get_or_init(|| {
@@ -288,6 +285,30 @@ impl Block {
         } else {
             None
         };
+        let panels = if packed.is_none() && transposed && crate::panels::available() {
+            self.weights_panels
+                .get_or_init(|| {
+                    let pack = |l: &Lin| {
+                        let (out, inp) = l.w.dims2().ok()?;
+                        let w = l.w.flatten_all().ok()?.to_vec1::<f32>().ok()?;
+                        crate::panels::PackedF32::pack(&w, inp, out)
+                    };
+                    Some([
+                        pack(&self.qkv)?,
+                        pack(&self.proj)?,
+                        pack(&self.fc1)?,
+                        pack(&self.fc2)?,
+                    ])
+                })
+                .as_ref()
+        } else {
+            None
+        };
+        let weight = |i: usize, w| match panels {
+            Some(p) => fused::Weight::Panels(&p[i], w),
+            None if transposed => fused::Weight::Transposed(w),
+            None => fused::Weight::Torch(w),
+        };
         let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
         let Some(s) = fused::cpu_f32_slices(&guards) else {
             return Ok(None);
@@ -295,16 +316,16 @@ impl Block {
         let p = fused::BlockParams {
             norm1_w: s[1],
             norm1_b: s[2],
-            qkv_w: packed.map_or(weight(s[3]), |p| fused::Weight::Bf16(&p[0])),
+            qkv_w: packed.map_or(weight(0, s[3]), |p| fused::Weight::Bf16(&p[0])),
             qkv_b: s[4],
-            proj_w: packed.map_or(weight(s[5]), |p| fused::Weight::Bf16(&p[1])),
+            proj_w: packed.map_or(weight(1, s[5]), |p| fused::Weight::Bf16(&p[1])),
             proj_b: s[6],
             ls1: s[7],
             norm2_w: s[8],
             norm2_b: s[9],
-            fc1_w: packed.map_or(weight(s[10]), |p| fused::Weight::Bf16(&p[2])),
+            fc1_w: packed.map_or(weight(2, s[10]), |p| fused::Weight::Bf16(&p[2])),
             fc1_b: s[11],
-            fc2_w: packed.map_or(weight(s[12]), |p| fused::Weight::Bf16(&p[3])),
+            fc2_w: packed.map_or(weight(3, s[12]), |p| fused::Weight::Bf16(&p[3])),
             fc2_b: s[13],
             ls2: s[14],
             eps: self.norm1.eps,
