@@ -227,9 +227,9 @@ mod avx2 {
                 // contract), its outputs rows t0..t0+nr of `dst`, and `panel` panel p of `w`.
                 unsafe {
                     let acc = if steps.is_empty() {
-                        sums(&rows, inp, panel)
+                        sums(&rows, 0..inp, panel)
                     } else {
-                        sums_at(&rows, steps, panel)
+                        sums(&rows, steps.iter().copied(), panel)
                     };
                     store(acc, d, out, nr, accumulate);
                 }
@@ -240,40 +240,22 @@ mod avx2 {
 
     type Acc = [[__m256; 2]; ROWS];
 
-    /// `Σ_i rows[r][i] · panel[i][0..16]` per row.
+    /// `Σ_t rows[r][offsets[t]] · panel[t][0..16]` per row: the offsets `0..inp` for a
+    /// plain product (no table read per step), or a table.
     ///
     /// # Safety
-    /// AVX2 + FMA; each `rows[r]` points at `inp` floats, `panel` at `inp × 16`.
+    /// AVX2 + FMA; each `rows[r] + offset` is in bounds, `panel` points at one 16-float row
+    /// per offset.
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::needless_range_loop)]
-    unsafe fn sums(rows: &[*const f32; ROWS], inp: usize, panel: *const f32) -> Acc {
+    unsafe fn sums(
+        rows: &[*const f32; ROWS],
+        offsets: impl Iterator<Item = usize>,
+        panel: *const f32,
+    ) -> Acc {
         let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
         let mut b = panel;
-        for i in 0..inp {
-            // SAFETY: i < inp: inside the panel and every row.
-            let (b0, b1) = unsafe { (_mm256_loadu_ps(b), _mm256_loadu_ps(b.add(8))) };
-            for r in 0..ROWS {
-                // SAFETY: as above.
-                let v = unsafe { _mm256_broadcast_ss(&*rows[r].add(i)) };
-                acc[r][0] = _mm256_fmadd_ps(v, b0, acc[r][0]);
-                acc[r][1] = _mm256_fmadd_ps(v, b1, acc[r][1]);
-            }
-            b = b.wrapping_add(COLS);
-        }
-        acc
-    }
-
-    /// `Σ_t rows[r][steps[t]] · panel[t][0..16]` per row.
-    ///
-    /// # Safety
-    /// AVX2 + FMA; each `rows[r] + steps[t]` is in bounds, `panel` points at
-    /// `steps.len() × 16` floats.
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::needless_range_loop)]
-    unsafe fn sums_at(rows: &[*const f32; ROWS], steps: &[usize], panel: *const f32) -> Acc {
-        let mut acc = [[_mm256_setzero_ps(); 2]; ROWS];
-        let mut b = panel;
-        for &s in steps {
+        for s in offsets {
             // SAFETY: inside the panel and every row, by the contract.
             let (b0, b1) = unsafe { (_mm256_loadu_ps(b), _mm256_loadu_ps(b.add(8))) };
             for r in 0..ROWS {

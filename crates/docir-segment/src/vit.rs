@@ -216,6 +216,22 @@ impl Block {
     /// The whole block in [`fused::block_forward`] when the input and every parameter are
     /// contiguous f32 on the CPU and no gradient is needed; `None` otherwise.
     /// With `bf16` (and AMX [`crate::amx::available`]) the four products run in bf16.
+    /// qkv, proj, fc1 and fc2's weights (PyTorch's `[out × in]`), each through `pack(w, in,
+    /// out)`; `None` if one cannot be read or packed.
+    fn pack_weights<T>(&self, pack: impl Fn(&[f32], usize, usize) -> Option<T>) -> Option<[T; 4]> {
+        let one = |l: &Lin| {
+            let (out, inp) = l.w.dims2().ok()?;
+            let w = l.w.flatten_all().ok()?.to_vec1::<f32>().ok()?;
+            pack(&w, inp, out)
+        };
+        Some([
+            one(&self.qkv)?,
+            one(&self.proj)?,
+            one(&self.fc1)?,
+            one(&self.fc2)?,
+        ])
+    }
+
     fn forward_fused(&self, x: &Tensor, bf16: bool) -> Result<Option<Tensor>> {
         let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
             (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
@@ -269,17 +285,9 @@ impl Block {
             self.weights_bf16
                 .get_or_init(|| {
                     // PyTorch's `[out × in]`: element (input i, output j) at `j · in + i`.
-                    let pack = |l: &Lin| {
-                        let (out, inp) = l.w.dims2().ok()?;
-                        let w = l.w.flatten_all().ok()?.to_vec1::<f32>().ok()?;
-                        crate::amx::PackedBf16::pack(&w, inp, out, 1, inp)
-                    };
-                    Some([
-                        pack(&self.qkv)?,
-                        pack(&self.proj)?,
-                        pack(&self.fc1)?,
-                        pack(&self.fc2)?,
-                    ])
+                    self.pack_weights(|w, inp, out| {
+                        crate::amx::PackedBf16::pack(w, inp, out, 1, inp)
+                    })
                 })
                 .as_ref()
         } else {
@@ -287,19 +295,7 @@ impl Block {
         };
         let panels = if packed.is_none() && transposed && crate::panels::available() {
             self.weights_panels
-                .get_or_init(|| {
-                    let pack = |l: &Lin| {
-                        let (out, inp) = l.w.dims2().ok()?;
-                        let w = l.w.flatten_all().ok()?.to_vec1::<f32>().ok()?;
-                        crate::panels::PackedF32::pack(&w, inp, out)
-                    };
-                    Some([
-                        pack(&self.qkv)?,
-                        pack(&self.proj)?,
-                        pack(&self.fc1)?,
-                        pack(&self.fc2)?,
-                    ])
-                })
+                .get_or_init(|| self.pack_weights(crate::panels::PackedF32::pack))
                 .as_ref()
         } else {
             None
