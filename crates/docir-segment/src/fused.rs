@@ -350,6 +350,32 @@ fn matmul(
     Ok(())
 }
 
+/// [`matmul`] with `b` packed in panels for the AVX2 kernel where it runs and `a` is read row
+/// by row ([`crate::panels::matmul`]): training's `x · wᵀ` and `g · w`, whose operands all
+/// change every step, so `b` is packed per call (a `k × n` copy against `m · k · n`
+/// multiply-adds). Measured 1.0–1.25× `gemm` at a 224² batch's shapes (`panels`'
+/// `training_product_rates`); the transposed products stay on `gemm`.
+#[allow(clippy::too_many_arguments)]
+fn matmul_train(
+    dst: &mut [f32],
+    dst_rs: usize,
+    acc: bool,
+    a: Mat<'_>,
+    b: Mat<'_>,
+    (m, n, k): (usize, usize, usize),
+    scale: f32,
+    par: Parallelism,
+) -> candle_core::Result<()> {
+    if crate::panels::available() && a.cs == 1 && m >= 48 && k > 0 {
+        if let Some(p) = crate::panels::PackedF32::pack_mat(b.data, (b.rs, b.cs), (k, n)) {
+            let threads = candle_core::utils::get_num_threads();
+            return crate::panels::matmul(dst, dst_rs, acc, a.data, a.rs, m, &p, scale, threads)
+                .map_err(candle_core::Error::Msg);
+        }
+    }
+    matmul(dst, dst_rs, acc, a, b, (m, n, k), scale, par)
+}
+
 fn parallelism() -> Parallelism {
     match candle_core::utils::get_num_threads() {
         0 | 1 => Parallelism::None,
@@ -1035,7 +1061,12 @@ impl CustomOp3 for LayerNormTrain {
             layer_norm_backward_rows(&mut dx, &mut dw, &mut db, s[0], s[1], s[2], self.eps);
             Ok((dx, dw, db))
         })?;
-        Ok((Some(like(dx, x)?), Some(like(dw, w)?), Some(like(db, w)?)))
+        let dx = if x.track_op() {
+            Some(like(dx, x)?)
+        } else {
+            None
+        };
+        Ok((dx, Some(like(dw, w)?), Some(like(db, w)?)))
     }
 }
 
@@ -1148,7 +1179,7 @@ impl CustomOp3 for ScaledResidualTrain {
 
     fn bwd(
         &self,
-        _x: &Tensor,
+        x: &Tensor,
         a: &Tensor,
         s: &Tensor,
         _res: &Tensor,
@@ -1160,7 +1191,8 @@ impl CustomOp3 for ScaledResidualTrain {
             scaled_residual_backward(&mut da, &mut ds, v[0], v[1], v[2]);
             Ok((da, ds))
         })?;
-        Ok((Some(g.clone()), Some(like(da, a)?), Some(like(ds, s)?)))
+        let dx = if x.track_op() { Some(g.clone()) } else { None };
+        Ok((dx, Some(like(da, a)?), Some(like(ds, s)?)))
     }
 }
 
@@ -1195,7 +1227,7 @@ impl CustomOp3 for LinearTrain {
         let rows = x.len() / inp;
         let mut y = vec![0f32; rows * out];
         fill_rows(&mut y, b);
-        matmul(
+        matmul_train(
             &mut y,
             out,
             true,
@@ -1229,31 +1261,35 @@ impl CustomOp3 for LinearTrain {
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (out, inp) = w.dims2()?;
+        let need_x = x.track_op();
         let (dx, dw, db) = with_slices(&[x, w, g], "linear backward", |s| {
             let (x, w, g) = (s[0], s[1], s[2]);
             let rows = x.len() / inp.max(1);
-            let mut dx = vec![0f32; rows * inp];
-            // dx = g · w, dw = gᵀ · x, db = Σ_rows g.
-            matmul(
-                &mut dx,
-                inp,
-                false,
-                Mat {
-                    data: g,
-                    rs: out,
-                    cs: 1,
-                },
-                Mat {
-                    data: w,
-                    rs: inp,
-                    cs: 1,
-                },
-                (rows, inp, out),
-                1.0,
-                parallelism(),
-            )?;
+            // dx = g · w (only where x leads to a variable: the first trained block's input
+            // is the cached output of the frozen ones), dw = gᵀ · x, db = Σ_rows g.
+            let mut dx = vec![0f32; if need_x { rows * inp } else { 0 }];
+            if need_x {
+                matmul_train(
+                    &mut dx,
+                    inp,
+                    false,
+                    Mat {
+                        data: g,
+                        rs: out,
+                        cs: 1,
+                    },
+                    Mat {
+                        data: w,
+                        rs: inp,
+                        cs: 1,
+                    },
+                    (rows, inp, out),
+                    1.0,
+                    parallelism(),
+                )?;
+            }
             let mut dw = vec![0f32; out * inp];
-            matmul(
+            matmul_train(
                 &mut dw,
                 inp,
                 false,
@@ -1275,7 +1311,8 @@ impl CustomOp3 for LinearTrain {
             column_sums(&mut db, g);
             Ok((dx, dw, db))
         })?;
-        Ok((Some(like(dx, x)?), Some(like(dw, w)?), Some(like(db, b)?)))
+        let dx = if need_x { Some(like(dx, x)?) } else { None };
+        Ok((dx, Some(like(dw, w)?), Some(like(db, b)?)))
     }
 }
 

@@ -83,6 +83,45 @@ impl PackedF32 {
     pub(crate) fn out(&self) -> usize {
         self.out
     }
+
+    /// Packs any `b[k × n]`, element `(t, j)` at `b[rs · t + cs · j]` (a product's right
+    /// operand in place: an activation, a weight either way round), the last panel padded
+    /// with zeros; `None` if an extent is zero or the slice is too short.
+    pub(crate) fn pack_mat(
+        b: &[f32],
+        (rs, cs): (usize, usize),
+        (k, n): (usize, usize),
+    ) -> Option<Self> {
+        if k == 0 || n == 0 || b.len() <= (k - 1) * rs + (n - 1) * cs {
+            return None;
+        }
+        let panels = n.div_ceil(COLS);
+        let mut data = vec![0f32; panels * k * COLS];
+        if rs <= cs {
+            // Columns of `b` are contiguous (`wᵀ` of a weight): read them in order; a panel's
+            // writes (one 64-byte line per input) stay in L1 across its 16 columns.
+            for j in 0..n {
+                let panel = &mut data[j / COLS * k * COLS..][..k * COLS];
+                for (t, d) in panel.chunks_exact_mut(COLS).enumerate() {
+                    d[j % COLS] = b[rs * t + cs * j];
+                }
+            }
+        } else {
+            for t in 0..k {
+                for p in 0..panels {
+                    let d = &mut data[(p * k + t) * COLS..][..COLS];
+                    for (j, d) in d.iter_mut().enumerate().take(n - p * COLS) {
+                        *d = b[rs * t + cs * (p * COLS + j)];
+                    }
+                }
+            }
+        }
+        Some(Self {
+            data,
+            inp: k,
+            out: n,
+        })
+    }
 }
 
 /// `dst[rows × out] (+)= x[rows × in] · wᵀ`, adding onto `dst` if `accumulate` (the bias
@@ -185,6 +224,92 @@ pub(crate) fn rows_product(
     Ok(())
 }
 
+/// Input features per pass of the general product: a tile's panel slice (`KC × 16` floats)
+/// stays in L1 and a block's rows (`BLOCK_ROWS × KC`) in L2 for long sums (a weight
+/// gradient sums over every token of the batch).
+const KC: usize = 512;
+/// Rows per block of the general product (its passes are twice as long as [`BLOCK_ROWS`]'s
+/// rows are for inference).
+const GENERAL_ROWS: usize = 24;
+
+/// The general product for training: `dst[m × n] (row stride dst_rs) = (accumulate ? dst :
+/// 0) + scale · a[m × k] · b[k × n]`, `a`'s rows `rs` apart and `b` packed by
+/// [`PackedF32::pack_mat`], on up to `threads` threads (blocks of rows). Errors name an
+/// extent that does not fit, or a CPU without the kernel.
+///
+/// A transposed `a` (a weight gradient `gᵀ · x`, attention's `Pᵀ · dO`) is not taken: read in
+/// place or copied into tiles per pass, it measured 0.74–0.98× `gemm`'s speed.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul(
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    a: &[f32],
+    rs: usize,
+    m: usize,
+    b: &PackedF32,
+    scale: f32,
+    threads: usize,
+) -> Result<(), String> {
+    if !available() {
+        return Err("panel kernel: this CPU has no AVX2 + FMA (or has AVX-512)".into());
+    }
+    let (k, n) = (b.inp, b.out);
+    if m == 0 {
+        return Ok(());
+    }
+    let dst_len = (m - 1) * dst_rs + n;
+    if dst_rs < n || dst.len() < dst_len {
+        return Err(format!(
+            "panel kernel: dst has {} floats for {m} rows of {n}, {dst_rs} apart",
+            dst.len()
+        ));
+    }
+    if rs < k || a.len() < (m - 1) * rs + k {
+        return Err(format!(
+            "panel kernel: a has {} floats for {m} rows of {k}, {rs} apart",
+            a.len()
+        ));
+    }
+    let dst = &mut dst[..dst_len];
+    let block = |r0: usize, d: &mut [f32]| {
+        let nb = (d.len() - n) / dst_rs + 1;
+        // SAFETY: `available` found AVX2 and FMA; rows r0..r0+nb of `a` read up to
+        // (r0+nb-1)·rs + k ≤ a.len() (checked above); `d` holds those rows of `dst`
+        // (nb-1 strides and n floats), an exclusive borrow; `b.data` holds ⌈n/16⌉ panels of
+        // `k × 16` (by construction in `pack_mat`).
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            avx2::general(
+                d,
+                dst_rs,
+                a.as_ptr().wrapping_add(r0 * rs),
+                rs,
+                nb,
+                b,
+                accumulate,
+                scale,
+            )
+        }
+    };
+    let per = if threads > 1 && m > ROWS {
+        m.div_ceil(threads).div_ceil(ROWS) * ROWS
+    } else {
+        m
+    };
+    let rb = per.min(GENERAL_ROWS);
+    if threads > 1 && m > ROWS {
+        dst.par_chunks_mut(rb * dst_rs)
+            .enumerate()
+            .for_each(|(bi, d)| block(bi * rb, d));
+    } else {
+        dst.chunks_mut(rb * dst_rs)
+            .enumerate()
+            .for_each(|(bi, d)| block(bi * rb, d));
+    }
+    Ok(())
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{COLS, ROWS};
@@ -234,6 +359,100 @@ mod avx2 {
                     store(acc, d, out, nr, accumulate);
                 }
                 t0 += nr;
+            }
+        }
+    }
+
+    /// Rows `0..nb` of the general product (`a` at the block's first row, `dst` its rows),
+    /// in passes of [`KC`](super::KC) inputs; only the first `b.out` columns are written.
+    ///
+    /// # Safety
+    /// AVX2 + FMA; rows `0..nb` of `a` (`rs` apart, `k` floats each) are in bounds; `dst`
+    /// holds `(nb-1)·dst_rs + n` floats; `b.data` holds ⌈n/16⌉ panels of `k × 16`.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn general(
+        dst: &mut [f32],
+        dst_rs: usize,
+        a: *const f32,
+        rs: usize,
+        nb: usize,
+        b: &super::PackedF32,
+        accumulate: bool,
+        scale: f32,
+    ) {
+        let (k, n) = (b.inp, b.out);
+        let mut k0 = 0;
+        while k0 < k {
+            let kc = (k - k0).min(super::KC);
+            let add = accumulate || k0 > 0;
+            for p in 0..n.div_ceil(COLS) {
+                let panel = b.data.as_ptr().wrapping_add((p * k + k0) * COLS);
+                let nc = (n - p * COLS).min(COLS);
+                let mut t0 = 0;
+                while t0 < nb {
+                    let nr = (nb - t0).min(ROWS);
+                    let rows: [*const f32; ROWS] =
+                        core::array::from_fn(|r| a.wrapping_add((t0 + r.min(nr - 1)) * rs + k0));
+                    let d = dst.as_mut_ptr().wrapping_add(t0 * dst_rs + p * COLS);
+                    // SAFETY: the tile's rows are rows of the block and its inputs k0..k0+kc
+                    // (in bounds by the contract), `panel` rows k0..k0+kc of panel p, and
+                    // the outputs rows t0..t0+nr, columns p·16..p·16+nc of `dst`.
+                    unsafe {
+                        let acc = sums(&rows, 0..kc, panel);
+                        store_general(acc, d, (dst_rs, nr, nc), add, scale);
+                    }
+                    t0 += nr;
+                }
+            }
+            k0 += kc;
+        }
+    }
+
+    /// `scale · acc` into the first `nr` rows and `nc` columns at `dst` (rows `stride`
+    /// apart), added onto what is there if `add`.
+    ///
+    /// # Safety
+    /// AVX2; `dst` points at `nr` rows of `nc` floats `stride` apart.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store_general(
+        acc: Acc,
+        dst: *mut f32,
+        (stride, nr, nc): (usize, usize, usize),
+        add: bool,
+        scale: f32,
+    ) {
+        let s = _mm256_set1_ps(scale);
+        for (r, a) in acc.iter().enumerate().take(nr) {
+            let o = dst.wrapping_add(r * stride);
+            if nc == COLS {
+                for (h, v) in a.iter().enumerate() {
+                    // SAFETY: row r < nr, 16 floats from its start (nc = 16).
+                    unsafe {
+                        let o = o.add(8 * h);
+                        let y = _mm256_mul_ps(*v, s);
+                        let y = if add {
+                            _mm256_add_ps(y, _mm256_loadu_ps(o))
+                        } else {
+                            y
+                        };
+                        _mm256_storeu_ps(o, y);
+                    }
+                }
+            } else {
+                let mut t = [0f32; COLS];
+                // SAFETY: `t` holds 16 floats.
+                unsafe {
+                    _mm256_storeu_ps(t.as_mut_ptr(), _mm256_mul_ps(a[0], s));
+                    _mm256_storeu_ps(t.as_mut_ptr().add(8), _mm256_mul_ps(a[1], s));
+                }
+                for (j, v) in t.iter().enumerate().take(nc) {
+                    // SAFETY: row r < nr, column j < nc.
+                    unsafe {
+                        let o = o.add(j);
+                        *o = if add { *o + v } else { *v };
+                    }
+                }
             }
         }
     }
@@ -379,6 +598,198 @@ mod tests {
         // One float short of the last row's reach.
         let short = &x[..x.len() - 1];
         assert!(rows_product(&mut dst, short, (rows, c), &segs, &packed, false, 1).is_err());
+    }
+
+    /// `Σ_t a(i, t) · b(t, j)` in f64.
+    fn plain(
+        a: &[f32],
+        (rs, cs): (usize, usize),
+        b: &[f32],
+        bs: (usize, usize),
+        (m, n, k): (usize, usize, usize),
+    ) -> Vec<f64> {
+        let mut y = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                y[i * n + j] = (0..k)
+                    .map(|t| a[rs * i + cs * t] as f64 * b[bs.0 * t + bs.1 * j] as f64)
+                    .sum();
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn the_general_product_is_the_plain_product() {
+        if !available() {
+            return;
+        }
+        // Training's products y = x·wᵀ and dx = g·w (`b` either way round in memory) at sizes
+        // around the tile (6), block (24), panel (16) and pass (512) sizes; columns not a
+        // multiple of 16; `a` rows and destination rows wider than their extents.
+        for (m, n, k) in [
+            (1, 1, 1),
+            (7, 20, 300),
+            (65, 48, 17),
+            (50, 33, 513),
+            (30, 40, 1100),
+            (13, 16, 512),
+        ] {
+            let a = values(m * (k + 5), 7);
+            let b = values(k * n, 8);
+            for (a_strides, b_strides) in [((k, 1), (n, 1)), ((k + 5, 1), (1, k))] {
+                let want = plain(&a, a_strides, &b, b_strides, (m, n, k));
+                let packed = PackedF32::pack_mat(&b, b_strides, (k, n)).unwrap();
+                for (threads, accumulate, scale, dst_rs) in
+                    [(1, false, 1.0, n), (2, true, 0.5, n + 3)]
+                {
+                    let base = values(m * dst_rs, 9);
+                    let mut dst = base.clone();
+                    matmul(
+                        &mut dst,
+                        dst_rs,
+                        accumulate,
+                        &a,
+                        a_strides.0,
+                        m,
+                        &packed,
+                        scale,
+                        threads,
+                    )
+                    .unwrap();
+                    for i in 0..m {
+                        for j in 0..dst_rs {
+                            let got = dst[i * dst_rs + j] as f64;
+                            let old = base[i * dst_rs + j] as f64;
+                            let e = if j >= n {
+                                old
+                            } else {
+                                scale as f64 * want[i * n + j] + if accumulate { old } else { 0.0 }
+                            };
+                            assert!(
+                                (got - e).abs() < 1e-4 * (1.0 + e.abs()),
+                                "{m}x{k}->{n} {a_strides:?} [{i},{j}]: {got} vs {e}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // One float short of `a`'s reach, of the destination's, and of `b`'s.
+        let p = PackedF32::pack_mat(&[1.0; 12], (4, 1), (3, 4)).unwrap();
+        let mut dst = vec![0f32; 8];
+        assert!(matmul(&mut dst, 4, false, &[1.0; 5], 3, 2, &p, 1.0, 1).is_err());
+        assert!(matmul(&mut dst, 4, false, &[1.0; 6], 2, 2, &p, 1.0, 1).is_err());
+        assert!(matmul(&mut dst[..7], 4, false, &[1.0; 6], 3, 2, &p, 1.0, 1).is_err());
+        assert!(matmul(&mut dst, 3, false, &[1.0; 6], 3, 2, &p, 1.0, 1).is_err());
+        assert!(PackedF32::pack_mat(&[1.0; 11], (4, 1), (3, 4)).is_none());
+    }
+
+    /// The general product against `gemm` at the fine-tuning backward's shapes (224², batch
+    /// 8: 2,056 tokens), calls alternated, median ms of each, with this thread's FMA peak:
+    /// `RAYON_NUM_THREADS=1 cargo test --release -p docir-segment --lib training_product_rates -- --ignored --nocapture`
+    #[test]
+    #[ignore = "timing: run by hand"]
+    fn training_product_rates() {
+        if !available() {
+            return;
+        }
+        let threads = rayon::current_num_threads();
+        // This thread's FMA peak now (the machine's speed swings): 12 chains of 8-float FMAs.
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn fma_peak() -> f64 {
+            use core::arch::x86_64::*;
+            let mut acc = [_mm256_set1_ps(0.0); 12];
+            let (x, y) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+            let n = 20_000_000usize;
+            let t = std::time::Instant::now();
+            for _ in 0..n {
+                for a in acc.iter_mut() {
+                    *a = _mm256_fmadd_ps(*a, x, y);
+                }
+            }
+            let s = t.elapsed().as_secs_f64();
+            core::hint::black_box(acc);
+            (n * 12 * 16) as f64 / s * 1e-9
+        }
+        // SAFETY: `available` found AVX2 and FMA.
+        println!("FMA peak, one thread: {:.1} GFLOP/s", unsafe { fma_peak() });
+        let rows = 2056;
+        // (name, m, n, k, a strides, b strides): forward x·wᵀ and dx = g·w at the block's
+        // four products.
+        let mut shapes = Vec::new();
+        for (inp, out) in [(384, 1152), (384, 384), (384, 1536), (1536, 384)] {
+            shapes.push((
+                format!("fwd {inp}->{out}"),
+                rows,
+                out,
+                inp,
+                (inp, 1),
+                (1, inp),
+            ));
+            shapes.push((
+                format!("dx  {out}->{inp}"),
+                rows,
+                inp,
+                out,
+                (out, 1),
+                (inp, 1),
+            ));
+        }
+        for (name, m, n, k, (ars, acs), (brs, bcs)) in shapes {
+            let a = values((m - 1) * ars + (k - 1) * acs + 1, 1);
+            let b = values((k - 1) * brs + (n - 1) * bcs + 1, 2);
+            let mut dst = vec![0f32; m * n];
+            let (mut tg, mut tp) = (Vec::new(), Vec::new());
+            for _ in 0..15 {
+                let t = std::time::Instant::now();
+                // SAFETY: the extents are those of the slices above.
+                unsafe {
+                    gemm::gemm(
+                        m,
+                        n,
+                        k,
+                        dst.as_mut_ptr(),
+                        1,
+                        n as isize,
+                        false,
+                        a.as_ptr(),
+                        acs as isize,
+                        ars as isize,
+                        b.as_ptr(),
+                        bcs as isize,
+                        brs as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        if threads > 1 {
+                            gemm::Parallelism::Rayon(threads)
+                        } else {
+                            gemm::Parallelism::None
+                        },
+                    );
+                }
+                tg.push(t.elapsed().as_secs_f64());
+                let t = std::time::Instant::now();
+                let p = PackedF32::pack_mat(&b, (brs, bcs), (k, n)).unwrap();
+                matmul(&mut dst, n, false, &a, ars, m, &p, 1.0, threads).unwrap();
+                tp.push(t.elapsed().as_secs_f64());
+            }
+            let med = |v: &mut Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let (g, p) = (med(&mut tg), med(&mut tp));
+            let gf = 2.0 * (m * n * k) as f64 * 1e-9;
+            println!(
+                "{name:>16}: gemm {:6.2} ms ({:5.1} GFLOP/s), panels {:6.2} ms ({:5.1}), speed-up {:.2}",
+                g * 1e3, gf / g, p * 1e3, gf / p, g / p
+            );
+            // SAFETY: as above.
+            println!("FMA peak, one thread: {:.1} GFLOP/s", unsafe { fma_peak() });
+        }
     }
 
     #[test]
