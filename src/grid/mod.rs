@@ -1069,6 +1069,15 @@ fn archived_result(spec: &GridSpec, k: &RunKey) -> PathBuf {
         .join(format!("{}.json", k.rel_dir().display()))
 }
 
+/// `k`'s archived result, if there is one that parses and belongs to `k` (an archive from an
+/// older spec or reward may hold another run's).
+fn archived_run(spec: &GridSpec, k: &RunKey) -> Option<RunResult> {
+    let text = fs::read_to_string(archived_result(spec, k)).ok()?;
+    serde_json::from_str::<RunResult>(&text)
+        .ok()
+        .filter(|r| r.matches(k))
+}
+
 /// A finished run's learning curve in the archive (`<results>/<name>/curves-data/<run>.csv`):
 /// the columns the figures plot, so a fresh checkout's `grid collect` draws every finished run
 /// without its run directory.
@@ -1163,15 +1172,9 @@ pub fn restore(spec: &GridSpec) -> Result<usize, GridError> {
         if read_result(&dir).is_ok_and(|r| r.matches(&k)) {
             continue;
         }
-        let Ok(text) = fs::read_to_string(archived_result(spec, &k)) else {
-            continue;
-        };
-        match serde_json::from_str::<RunResult>(&text) {
-            Ok(r) if r.matches(&k) => {
-                write_result(&dir, &r)?;
-                n += 1;
-            }
-            _ => {}
+        if let Some(r) = archived_run(spec, &k) {
+            write_result(&dir, &r)?;
+            n += 1;
         }
     }
     for j in spec.stage_jobs(Stage::Bank) {
@@ -1209,12 +1212,7 @@ pub fn curves(spec: &GridSpec, dir: &Path) -> Result<Vec<PathBuf>, GridError> {
             let archived = archived_curve(spec, &k);
             let m = match run_curve(spec, &k)? {
                 Some(m) => m,
-                None if archived.exists()
-                    && fs::read_to_string(archived_result(spec, &k))
-                        .ok()
-                        .and_then(|t| serde_json::from_str::<RunResult>(&t).ok())
-                        .is_some_and(|r| r.matches(&k)) =>
-                {
+                None if archived.exists() && archived_run(spec, &k).is_some() => {
                     docir_policy::metrics::read_metrics(&archived)
                         .map_err(|e| io_err(&archived, e))?
                 }
