@@ -1321,16 +1321,61 @@ fn m(data: &[f32], rs: usize, cs: usize) -> Mat<'_> {
     Mat { data, rs, cs }
 }
 
+/// Image `job / heads`, head `job % heads`'s q, k and v in `qkv [b·n × 3c]` (rows `3c` apart).
+fn head_qkv(
+    qkv: &[f32],
+    job: usize,
+    (n, c): (usize, usize),
+    heads: usize,
+) -> (&[f32], &[f32], &[f32]) {
+    let hd = c / heads;
+    let base = (job / heads) * n * 3 * c + (job % heads) * hd;
+    (&qkv[base..], &qkv[base + c..], &qkv[base + 2 * c..])
+}
+
+/// One head's `P = softmax(Q Kᵀ / √hd)` (`n × n`).
+fn head_probs(
+    q: &[f32],
+    k: &[f32],
+    n: usize,
+    hd: usize,
+    c: usize,
+) -> candle_core::Result<Vec<f32>> {
+    let mut p = vec![0f32; n * n];
+    matmul(
+        &mut p,
+        n,
+        false,
+        m(q, 3 * c, 1),
+        m(k, 1, 3 * c),
+        (n, n, hd),
+        1.0 / (hd as f32).sqrt(),
+        Parallelism::None,
+    )?;
+    softmax_rows(&mut p, n);
+    Ok(p)
+}
+
 /// Multi-head self-attention from the packed `qkv [b, n, 3c]` (timm's `(3, heads, hd)` order
 /// in the last dimension) to the heads' outputs `[b, n, c]`, `softmax(Q Kᵀ / √hd) V` per
-/// image and head, with its backward (the probabilities recomputed there, as flash attention
-/// does, rather than kept).
-#[derive(Debug, Clone, Copy)]
+/// image and head, with its backward. The forward keeps each head's probabilities for the
+/// backward (`n²` floats per image and head: 12.7 MB per block at 224², batch 8), which then
+/// skips a product and a softmax per head; without them (a backward of another instance) it
+/// recomputes them, as flash attention does.
+#[derive(Debug)]
 pub(crate) struct AttentionTrain {
-    pub(crate) heads: usize,
+    heads: usize,
+    probs: std::sync::Mutex<Option<Vec<Vec<f32>>>>,
 }
 
 impl AttentionTrain {
+    pub(crate) fn new(heads: usize) -> Self {
+        Self {
+            heads,
+            probs: std::sync::Mutex::new(None),
+        }
+    }
+
     fn dims(&self, l: &[usize]) -> candle_core::Result<(usize, usize, usize)> {
         match *l {
             [b, n, c3] if c3 % 3 == 0 && self.heads > 0 && (c3 / 3) % self.heads == 0 => {
@@ -1349,8 +1394,45 @@ impl CustomOp1 for AttentionTrain {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let qkv = op_slice(s, l, "attention qkv")?;
         let (b, n, c) = self.dims(l.dims())?;
+        let heads = self.heads;
+        let hd = c / heads;
+        if qkv.len() != b * n * 3 * c {
+            return Err(extent_error("attention qkv"));
+        }
+        // As `attention` (the same calls, so the same values), keeping P.
+        let per: Vec<candle_core::Result<(Vec<f32>, Vec<f32>)>> = (0..b * heads)
+            .into_par_iter()
+            .map(|job| {
+                let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
+                let p = head_probs(q, k, n, hd, c)?;
+                let mut o = vec![0f32; n * hd];
+                matmul(
+                    &mut o,
+                    hd,
+                    false,
+                    m(&p, n, 1),
+                    m(v, 3 * c, 1),
+                    (n, hd, n),
+                    1.0,
+                    Parallelism::None,
+                )?;
+                Ok((o, p))
+            })
+            .collect();
         let mut out = vec![0f32; b * n * c];
-        attention(&mut out, qkv, b, n, c, self.heads, false)?;
+        let mut probs = Vec::with_capacity(b * heads);
+        for (job, r) in per.into_iter().enumerate() {
+            let (o, p) = r?;
+            let (img, h) = (job / heads, job % heads);
+            for (t, row) in o.chunks_exact(hd).enumerate() {
+                let at = (img * n + t) * c + h * hd;
+                out[at..at + hd].copy_from_slice(row);
+            }
+            probs.push(p);
+        }
+        if let Ok(mut kept) = self.probs.lock() {
+            *kept = Some(probs);
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, n, c))))
     }
 
@@ -1364,27 +1446,28 @@ impl CustomOp1 for AttentionTrain {
             if qkv.len() != b * n * 3 * c || g.len() != b * n * c {
                 return Err(extent_error("attention backward"));
             }
+            let kept = self.probs.lock().ok();
+            let kept = kept
+                .as_ref()
+                .and_then(|k| k.as_ref())
+                .filter(|k| k.len() == b * heads && k.iter().all(|p| p.len() == n * n));
             let per: Vec<candle_core::Result<[Vec<f32>; 3]>> = (0..b * heads)
                 .into_par_iter()
                 .map(|job| {
-                    let (img, h) = (job / heads, job % heads);
-                    let base = img * n * 3 * c + h * hd;
-                    let (q, k, v) = (&qkv[base..], &qkv[base + c..], &qkv[base + 2 * c..]);
+                    let img = job / heads;
+                    let h = job % heads;
+                    let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
                     let go = &g[img * n * c + h * hd..];
                     let none = Parallelism::None;
-                    // P = softmax(scale · Q Kᵀ), recomputed.
-                    let mut p = vec![0f32; n * n];
-                    matmul(
-                        &mut p,
-                        n,
-                        false,
-                        m(q, 3 * c, 1),
-                        m(k, 1, 3 * c),
-                        (n, n, hd),
-                        scale,
-                        none,
-                    )?;
-                    softmax_rows(&mut p, n);
+                    // P = softmax(scale · Q Kᵀ), from the forward or recomputed.
+                    let recomputed;
+                    let p: &[f32] = match kept {
+                        Some(k) => &k[job],
+                        None => {
+                            recomputed = head_probs(q, k, n, hd, c)?;
+                            &recomputed
+                        }
+                    };
                     // dV = Pᵀ dO, dP = dO Vᵀ, dS = P ⊙ (dP − rowsum(dP ⊙ P)).
                     let mut dv = vec![0f32; n * hd];
                     matmul(

@@ -178,7 +178,7 @@ impl Block {
         if fused && qkv.track_op() && cpu_f32(&[&qkv]) {
             let y = qkv
                 .contiguous()?
-                .apply_op1(fused::AttentionTrain { heads: self.heads })?;
+                .apply_op1(fused::AttentionTrain::new(self.heads))?;
             return self.proj.forward_with(&y, fused);
         }
         let qkv = qkv
@@ -924,6 +924,36 @@ mod fused_tests {
             );
             assert!(e < 1e-4, "{name}: gradient differs by {e}");
         }
+    }
+
+    #[test]
+    fn attention_backward_with_kept_probabilities_is_the_recomputed_one() {
+        use candle_core::CustomOp1;
+        // 2 images, 7 tokens, 2 heads of 8: the backward of a graph (probabilities kept by
+        // the forward) against a fresh op's (recomputed), bit for bit.
+        let qkv = candle_core::Var::from_tensor(&randn(&[2, 7, 48], 1.0, 21)).unwrap();
+        let y = qkv
+            .as_tensor()
+            .apply_op1(fused::AttentionTrain::new(2))
+            .unwrap();
+        let probe = randn(y.dims(), 1.0, 22);
+        let grads = (&y * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let kept = grads.get(qkv.as_tensor()).unwrap();
+        let fresh = fused::AttentionTrain::new(2)
+            .bwd(qkv.as_tensor(), &y, &probe)
+            .unwrap()
+            .unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(kept), bits(&fresh));
+        assert!(bits(kept).iter().any(|&b| b != 0));
     }
 
     #[test]
