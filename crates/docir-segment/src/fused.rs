@@ -1474,7 +1474,7 @@ impl CustomOp1 for AttentionTrain {
                         &mut dv,
                         hd,
                         false,
-                        m(&p, 1, n),
+                        m(p, 1, n),
                         m(go, c, 1),
                         (n, hd, n),
                         1.0,
@@ -1492,7 +1492,7 @@ impl CustomOp1 for AttentionTrain {
                         none,
                     )?;
                     let mut ds = vec![0f32; n * n];
-                    softmax_backward_rows(&mut ds, &p, &dp, n);
+                    softmax_backward_rows(&mut ds, p, &dp, n);
                     // dQ = scale · dS K, dK = scale · dSᵀ Q.
                     let mut dq = vec![0f32; n * hd];
                     matmul(
