@@ -1265,8 +1265,8 @@ impl CustomOp3 for LinearTrain {
         let (dx, dw, db) = with_slices(&[x, w, g], "linear backward", |s| {
             let (x, w, g) = (s[0], s[1], s[2]);
             let rows = x.len() / inp.max(1);
-            // dx = g · w (only where x leads to a variable: the first trained block's input
-            // is the cached output of the frozen ones), dw = gᵀ · x, db = Σ_rows g.
+            // dx = g · w (only where x leads to a variable: a frozen layer's output has no
+            // use for it), dw = gᵀ · x, db = Σ_rows g.
             let mut dx = vec![0f32; if need_x { rows * inp } else { 0 }];
             if need_x {
                 matmul_train(
