@@ -736,12 +736,25 @@ mod tests {
                 (inp, 1),
             ));
         }
+        // One attention head's products with `a` read row by row (257 tokens: 224²; 65:
+        // 112²; hd 64, rows of qkv 1,152 apart): S = Q·Kᵀ, O = P·V, dP = dO·Vᵀ, dQ = dS·K.
+        for t in [257, 65] {
+            shapes.push((format!("S = QKt n{t}"), t, t, 64, (1152, 1), (1, 1152)));
+            shapes.push((format!("O = PV n{t}"), t, 64, t, (t, 1), (1152, 1)));
+            shapes.push((format!("dP = dOVt n{t}"), t, t, 64, (384, 1), (1, 1152)));
+            shapes.push((format!("dQ = dSK n{t}"), t, 64, t, (t, 1), (1152, 1)));
+        }
         for (name, m, n, k, (ars, acs), (brs, bcs)) in shapes {
             let a = values((m - 1) * ars + (k - 1) * acs + 1, 1);
             let b = values((k - 1) * brs + (n - 1) * bcs + 1, 2);
             let mut dst = vec![0f32; m * n];
-            let (mut tg, mut tp) = (Vec::new(), Vec::new());
-            for _ in 0..15 {
+            let (mut tg, mut tp, mut tk) = (Vec::new(), Vec::new(), Vec::new());
+            let pre = PackedF32::pack_mat(&b, (brs, bcs), (k, n)).unwrap();
+            let reps = if m * n * k < 1 << 24 { 301 } else { 15 };
+            for _ in 0..reps {
+                let t = std::time::Instant::now();
+                matmul(&mut dst, n, false, &a, ars, m, &pre, 1.0, threads).unwrap();
+                tk.push(t.elapsed().as_secs_f64());
                 let t = std::time::Instant::now();
                 // SAFETY: the extents are those of the slices above.
                 unsafe {
@@ -781,11 +794,11 @@ mod tests {
                 v.sort_by(f64::total_cmp);
                 v[v.len() / 2]
             };
-            let (g, p) = (med(&mut tg), med(&mut tp));
+            let (g, p, kk) = (med(&mut tg), med(&mut tp), med(&mut tk));
             let gf = 2.0 * (m * n * k) as f64 * 1e-9;
             println!(
-                "{name:>16}: gemm {:6.2} ms ({:5.1} GFLOP/s), panels {:6.2} ms ({:5.1}), speed-up {:.2}",
-                g * 1e3, gf / g, p * 1e3, gf / p, g / p
+                "{name:>16}: gemm {:6.3} ms ({:5.1} GFLOP/s), panels {:6.3} ms ({:5.1}), speed-up {:.2}; prepacked {:.1} GFLOP/s",
+                g * 1e3, gf / g, p * 1e3, gf / p, g / p, gf / kk
             );
             // SAFETY: as above.
             println!("FMA peak, one thread: {:.1} GFLOP/s", unsafe { fma_peak() });
