@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! cargo run --release --example bench_train -- --threads 1 --steps 16384 --json
+//! cargo run --release --features cuda --example bench_train -- --device cuda --json   # on a GPU
 //! ```
 //!
 //! Trains DOCIR on Pick (varying target, 2 cubes, 1 plate, 64²) with the grid's PPO config
@@ -47,6 +48,10 @@ struct Args {
     /// Run seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// cpu | cuda | cuda:N (CUDA needs a build with `--features cuda`). Off the CPU the
+    /// update's fraction of the CPU's FMA peak is not reported.
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Only measure the FMA peak.
     #[arg(long)]
     peak_only: bool,
@@ -101,6 +106,7 @@ fn main() -> Result<()> {
     let a = Args::parse();
     // Before candle or rayon start a pool.
     std::env::set_var("RAYON_NUM_THREADS", a.threads.max(1).to_string());
+    let device = docir_policy::device(&a.device)?;
     let peak = docir_policy::peak::fma_peak(a.threads, Duration::from_millis(500));
     println!(
         "FMA peak: {:.1} GFLOP/s on {} thread(s) ({} lanes)",
@@ -139,7 +145,6 @@ fn main() -> Result<()> {
     opts.eval_episodes = a.eval_episodes;
     let out = std::env::temp_dir().join(format!("docir-bench-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let device = candle_core::Device::Cpu;
     let mut rows: Vec<std::collections::HashMap<String, f64>> = Vec::new();
     let summary = run(
         opts,
@@ -183,17 +188,24 @@ fn main() -> Result<()> {
          masks + obs {obs_s:.3}), update {update:.3} s ({:.0} % of the iteration)",
         100.0 * update / iter
     );
+    // The CPU's peak says nothing about a GPU's update.
+    let of_peak = device.is_cpu().then(|| update_gflops / peak.gflops);
     println!(
-        "network: {:.2} MFLOP/sample forward; update {update_gflops:.1} GFLOP/s ({:.0} % of \
-         the FMA peak), inference {infer_gflops:.1} GFLOP/s",
+        "network: {:.2} MFLOP/sample forward on {}; update {update_gflops:.1} GFLOP/s ({}), \
+         inference {infer_gflops:.1} GFLOP/s",
         f / 1e6,
-        100.0 * update_gflops / peak.gflops
+        a.device,
+        of_peak.map_or(
+            "the CPU's FMA peak does not apply".to_string(),
+            |x| format!("{:.0} % of the FMA peak", 100.0 * x)
+        ),
     );
     if a.json {
         println!(
             "{}",
             serde_json::json!({
                 "threads": a.threads,
+                "device": a.device,
                 "steps": summary.global_step,
                 "iterations": rows.len(),
                 "env_steps_per_s": sps,
@@ -206,7 +218,7 @@ fn main() -> Result<()> {
                 "update_gflops": update_gflops,
                 "inference_gflops": infer_gflops,
                 "fma_peak_gflops": peak.gflops,
-                "update_fraction_of_peak": update_gflops / peak.gflops,
+                "update_fraction_of_peak": of_peak,
                 "elapsed_s": summary.elapsed_s,
             })
         );
