@@ -32,7 +32,9 @@
 //! cached in training), then per step the last N blocks and the final norm forward with
 //! their parameters as variables, a loss (mean square of the normalised tokens) and its
 //! backward; batch `--train-batch` (8), at each `--sizes`; as `scripts/bench_vit_torch.py
-//! --backward N` does in PyTorch.
+//! --backward N` does in PyTorch. With `--reference` the same step through a graph node per
+//! layer (`Vit::with_block_training_op(false)`, the same values) is timed too, the two
+//! alternated rep by rep.
 //!
 //! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles
 //! (`Segmenter::set_bf16_products`; only where the CPU has AMX-BF16): the forward table gets
@@ -351,6 +353,7 @@ fn backward(a: &Args) -> Result<()> {
         }
     }
     let vit = Vit::new(&cfg, &params)?;
+    let per_layer = Vit::new(&cfg, &params)?.with_block_training_op(false);
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
     println!("| input | batch | blocks trained | candle ms / step (forward + backward) |");
@@ -360,7 +363,7 @@ fn backward(a: &Args) -> Result<()> {
         let x = Tensor::randn(0f32, 1f32, (b, 3, s, s), &dev)?;
         let (tok, _) = vit.run_blocks(&vit.embed(&x)?.detach(), 0, first, &[])?;
         let tok = tok.detach();
-        let step = || -> Result<()> {
+        let step = |vit: &Vit| -> Result<()> {
             let (out, _) = vit.run_blocks(&tok, first, cfg.depth, &[])?;
             let p = cfg.patch_size;
             let loss = vit.to_grid(&out, s / p, s / p)?.sqr()?.mean_all()?;
@@ -374,25 +377,36 @@ fn backward(a: &Args) -> Result<()> {
             Ok(())
         };
         for _ in 0..2 {
-            step()?;
+            step(&vit)?;
         }
-        let mut runs = Vec::new();
-        for _ in 0..a.reps.max(1) {
+        let timed = |vit: &Vit| -> Result<f64> {
             let t = Instant::now();
             let mut k = 0usize;
             while k == 0 || t.elapsed().as_secs_f64() < a.secs {
-                step()?;
+                step(vit)?;
                 k += 1;
             }
-            runs.push(t.elapsed().as_secs_f64() * 1e3 / k as f64);
+            Ok(t.elapsed().as_secs_f64() * 1e3 / k as f64)
+        };
+        let (mut runs, mut runs_ref) = (Vec::new(), Vec::new());
+        for _ in 0..a.reps.max(1) {
+            runs.push(timed(&vit)?);
+            if a.reference {
+                runs_ref.push(timed(&per_layer)?);
+            }
         }
         let ms = median(runs);
-        println!("| {s}² | {b} | {n} | {ms:.1} |");
+        let ms_ref = (!runs_ref.is_empty()).then(|| median(runs_ref));
+        match ms_ref {
+            Some(r) => println!("| {s}² | {b} | {n} | {ms:.1} (a node per layer: {r:.1}) |"),
+            None => println!("| {s}² | {b} | {n} | {ms:.1} |"),
+        }
         rows.push(serde_json::json!({
             "size": s,
             "batch": b,
             "blocks": n,
             "ms_per_step": (ms * 10.0).round() / 10.0,
+            "ms_per_step_per_layer_nodes": ms_ref.map(|r| (r * 10.0).round() / 10.0),
         }));
     }
     println!(

@@ -1226,25 +1226,7 @@ impl CustomOp3 for LinearTrain {
         }
         let rows = x.len() / inp;
         let mut y = vec![0f32; rows * out];
-        fill_rows(&mut y, b);
-        matmul_train(
-            &mut y,
-            out,
-            true,
-            Mat {
-                data: x,
-                rs: inp,
-                cs: 1,
-            },
-            Mat {
-                data: w,
-                rs: 1,
-                cs: inp,
-            },
-            (rows, out, inp),
-            1.0,
-            parallelism(),
-        )?;
+        linear_train_forward(&mut y, x, w, b, (rows, inp, out))?;
         let mut dims = l1.dims().to_vec();
         if let Some(d) = dims.last_mut() {
             *d = out;
@@ -1261,59 +1243,79 @@ impl CustomOp3 for LinearTrain {
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (out, inp) = w.dims2()?;
+        // dx only where x leads to a variable: a frozen layer's output has no use for it.
         let need_x = x.track_op();
         let (dx, dw, db) = with_slices(&[x, w, g], "linear backward", |s| {
             let (x, w, g) = (s[0], s[1], s[2]);
             let rows = x.len() / inp.max(1);
-            // dx = g · w (only where x leads to a variable: a frozen layer's output has no
-            // use for it), dw = gᵀ · x, db = Σ_rows g.
             let mut dx = vec![0f32; if need_x { rows * inp } else { 0 }];
-            if need_x {
-                matmul_train(
-                    &mut dx,
-                    inp,
-                    false,
-                    Mat {
-                        data: g,
-                        rs: out,
-                        cs: 1,
-                    },
-                    Mat {
-                        data: w,
-                        rs: inp,
-                        cs: 1,
-                    },
-                    (rows, inp, out),
-                    1.0,
-                    parallelism(),
-                )?;
-            }
-            let mut dw = vec![0f32; out * inp];
-            matmul_train(
-                &mut dw,
-                inp,
-                false,
-                Mat {
-                    data: g,
-                    rs: 1,
-                    cs: out,
-                },
-                Mat {
-                    data: x,
-                    rs: inp,
-                    cs: 1,
-                },
-                (out, inp, rows),
-                1.0,
-                parallelism(),
-            )?;
-            let mut db = vec![0f32; out];
-            column_sums(&mut db, g);
+            let (mut dw, mut db) = (vec![0f32; out * inp], vec![0f32; out]);
+            let dxs = need_x.then_some(dx.as_mut_slice());
+            linear_train_backward(dxs, &mut dw, &mut db, x, w, g, (rows, inp, out))?;
             Ok((dx, dw, db))
         })?;
         let dx = if need_x { Some(like(dx, x)?) } else { None };
         Ok((dx, Some(like(dw, w)?), Some(like(db, b)?)))
     }
+}
+
+/// `y[rows × out] = x · wᵀ + b` (`w` in PyTorch's `[out × in]`), the bias written first.
+fn linear_train_forward(
+    y: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    (rows, inp, out): (usize, usize, usize),
+) -> candle_core::Result<()> {
+    fill_rows(y, b);
+    matmul_train(
+        y,
+        out,
+        true,
+        m(x, inp, 1),
+        m(w, 1, inp),
+        (rows, out, inp),
+        1.0,
+        parallelism(),
+    )
+}
+
+/// The backward of [`linear_train_forward`] for the output gradient `g[rows × out]`:
+/// `dx = g · w` (if asked), `dw = gᵀ · x` (written), `db += Σ_rows g`.
+#[allow(clippy::too_many_arguments)]
+fn linear_train_backward(
+    dx: Option<&mut [f32]>,
+    dw: &mut [f32],
+    db: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    g: &[f32],
+    (rows, inp, out): (usize, usize, usize),
+) -> candle_core::Result<()> {
+    if let Some(dx) = dx {
+        matmul_train(
+            dx,
+            inp,
+            false,
+            m(g, out, 1),
+            m(w, inp, 1),
+            (rows, inp, out),
+            1.0,
+            parallelism(),
+        )?;
+    }
+    matmul_train(
+        dw,
+        inp,
+        false,
+        m(g, 1, out),
+        m(x, inp, 1),
+        (out, inp, rows),
+        1.0,
+        parallelism(),
+    )?;
+    column_sums(db, g);
+    Ok(())
 }
 
 /// A matrix view (see [`Mat`]).
@@ -1394,42 +1396,7 @@ impl CustomOp1 for AttentionTrain {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let qkv = op_slice(s, l, "attention qkv")?;
         let (b, n, c) = self.dims(l.dims())?;
-        let heads = self.heads;
-        let hd = c / heads;
-        if qkv.len() != b * n * 3 * c {
-            return Err(extent_error("attention qkv"));
-        }
-        // As `attention` (the same calls, so the same values), keeping P.
-        let per: Vec<candle_core::Result<(Vec<f32>, Vec<f32>)>> = (0..b * heads)
-            .into_par_iter()
-            .map(|job| {
-                let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
-                let p = head_probs(q, k, n, hd, c)?;
-                let mut o = vec![0f32; n * hd];
-                matmul(
-                    &mut o,
-                    hd,
-                    false,
-                    m(&p, n, 1),
-                    m(v, 3 * c, 1),
-                    (n, hd, n),
-                    1.0,
-                    Parallelism::None,
-                )?;
-                Ok((o, p))
-            })
-            .collect();
-        let mut out = vec![0f32; b * n * c];
-        let mut probs = Vec::with_capacity(b * heads);
-        for (job, r) in per.into_iter().enumerate() {
-            let (o, p) = r?;
-            let (img, h) = (job / heads, job % heads);
-            for (t, row) in o.chunks_exact(hd).enumerate() {
-                let at = (img * n + t) * c + h * hd;
-                out[at..at + hd].copy_from_slice(row);
-            }
-            probs.push(p);
-        }
+        let (out, probs) = attention_train_forward(qkv, (b, n, c), self.heads)?;
         if let Ok(mut kept) = self.probs.lock() {
             *kept = Some(probs);
         }
@@ -1438,100 +1405,413 @@ impl CustomOp1 for AttentionTrain {
 
     fn bwd(&self, qkv: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (b, n, c) = self.dims(qkv.dims())?;
-        let heads = self.heads;
-        let hd = c / heads;
-        let scale = 1.0 / (hd as f32).sqrt();
         let dqkv = with_slices(&[qkv, g], "attention backward", |s| {
-            let (qkv, g) = (s[0], s[1]);
-            if qkv.len() != b * n * 3 * c || g.len() != b * n * c {
-                return Err(extent_error("attention backward"));
-            }
             let kept = self.probs.lock().ok();
-            let kept = kept
-                .as_ref()
-                .and_then(|k| k.as_ref())
-                .filter(|k| k.len() == b * heads && k.iter().all(|p| p.len() == n * n));
-            let per: Vec<candle_core::Result<[Vec<f32>; 3]>> = (0..b * heads)
-                .into_par_iter()
-                .map(|job| {
-                    let img = job / heads;
-                    let h = job % heads;
-                    let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
-                    let go = &g[img * n * c + h * hd..];
-                    let none = Parallelism::None;
-                    // P = softmax(scale · Q Kᵀ), from the forward or recomputed.
-                    let recomputed;
-                    let p: &[f32] = match kept {
-                        Some(k) => &k[job],
-                        None => {
-                            recomputed = head_probs(q, k, n, hd, c)?;
-                            &recomputed
-                        }
-                    };
-                    // dV = Pᵀ dO, dP = dO Vᵀ, dS = P ⊙ (dP − rowsum(dP ⊙ P)).
-                    let mut dv = vec![0f32; n * hd];
-                    matmul(
-                        &mut dv,
-                        hd,
-                        false,
-                        m(p, 1, n),
-                        m(go, c, 1),
-                        (n, hd, n),
-                        1.0,
-                        none,
-                    )?;
-                    let mut dp = vec![0f32; n * n];
-                    matmul(
-                        &mut dp,
-                        n,
-                        false,
-                        m(go, c, 1),
-                        m(v, 1, 3 * c),
-                        (n, n, hd),
-                        1.0,
-                        none,
-                    )?;
-                    let mut ds = vec![0f32; n * n];
-                    softmax_backward_rows(&mut ds, p, &dp, n);
-                    // dQ = scale · dS K, dK = scale · dSᵀ Q.
-                    let mut dq = vec![0f32; n * hd];
-                    matmul(
-                        &mut dq,
-                        hd,
-                        false,
-                        m(&ds, n, 1),
-                        m(k, 3 * c, 1),
-                        (n, hd, n),
-                        scale,
-                        none,
-                    )?;
-                    let mut dk = vec![0f32; n * hd];
-                    matmul(
-                        &mut dk,
-                        hd,
-                        false,
-                        m(&ds, 1, n),
-                        m(q, 3 * c, 1),
-                        (n, hd, n),
-                        scale,
-                        none,
-                    )?;
-                    Ok([dq, dk, dv])
-                })
-                .collect();
-            let mut dqkv = vec![0f32; b * n * 3 * c];
-            for (job, parts) in per.into_iter().enumerate() {
-                let (img, h) = (job / heads, job % heads);
-                for (part, d) in parts?.iter().enumerate() {
-                    for (t, row) in d.chunks_exact(hd).enumerate() {
-                        let at = (img * n + t) * 3 * c + part * c + h * hd;
-                        dqkv[at..at + hd].copy_from_slice(row);
-                    }
-                }
-            }
-            Ok(dqkv)
+            let kept = kept.as_ref().and_then(|k| k.as_deref());
+            attention_backward(s[0], s[1], (b, n, c), self.heads, kept)
         })?;
         Ok(Some(like(dqkv, qkv)?))
+    }
+}
+
+/// The attention's forward for training: as [`attention`] (the same calls, so the same
+/// values), with each head's probabilities (image-major, then head) for the backward.
+fn attention_train_forward(
+    qkv: &[f32],
+    (b, n, c): (usize, usize, usize),
+    heads: usize,
+) -> candle_core::Result<(Vec<f32>, Vec<Vec<f32>>)> {
+    let hd = c / heads;
+    if qkv.len() != b * n * 3 * c {
+        return Err(extent_error("attention qkv"));
+    }
+    let per: Vec<candle_core::Result<(Vec<f32>, Vec<f32>)>> = (0..b * heads)
+        .into_par_iter()
+        .map(|job| {
+            let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
+            let p = head_probs(q, k, n, hd, c)?;
+            let mut o = vec![0f32; n * hd];
+            matmul(
+                &mut o,
+                hd,
+                false,
+                m(&p, n, 1),
+                m(v, 3 * c, 1),
+                (n, hd, n),
+                1.0,
+                Parallelism::None,
+            )?;
+            Ok((o, p))
+        })
+        .collect();
+    let mut out = vec![0f32; b * n * c];
+    let mut probs = Vec::with_capacity(b * heads);
+    for (job, r) in per.into_iter().enumerate() {
+        let (o, p) = r?;
+        let (img, h) = (job / heads, job % heads);
+        for (t, row) in o.chunks_exact(hd).enumerate() {
+            let at = (img * n + t) * c + h * hd;
+            out[at..at + hd].copy_from_slice(row);
+        }
+        probs.push(p);
+    }
+    Ok((out, probs))
+}
+
+/// `dqkv` from the heads' output gradient `g [b·n × c]`, with the forward's probabilities
+/// where given (else recomputed).
+fn attention_backward(
+    qkv: &[f32],
+    g: &[f32],
+    (b, n, c): (usize, usize, usize),
+    heads: usize,
+    kept: Option<&[Vec<f32>]>,
+) -> candle_core::Result<Vec<f32>> {
+    let hd = c / heads;
+    let scale = 1.0 / (hd as f32).sqrt();
+    if qkv.len() != b * n * 3 * c || g.len() != b * n * c {
+        return Err(extent_error("attention backward"));
+    }
+    let kept = kept.filter(|k| k.len() == b * heads && k.iter().all(|p| p.len() == n * n));
+    let per: Vec<candle_core::Result<[Vec<f32>; 3]>> = (0..b * heads)
+        .into_par_iter()
+        .map(|job| {
+            let img = job / heads;
+            let h = job % heads;
+            let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
+            let go = &g[img * n * c + h * hd..];
+            let none = Parallelism::None;
+            // P = softmax(scale · Q Kᵀ), from the forward or recomputed.
+            let recomputed;
+            let p: &[f32] = match kept {
+                Some(k) => &k[job],
+                None => {
+                    recomputed = head_probs(q, k, n, hd, c)?;
+                    &recomputed
+                }
+            };
+            // dV = Pᵀ dO, dP = dO Vᵀ, dS = P ⊙ (dP − rowsum(dP ⊙ P)).
+            let mut dv = vec![0f32; n * hd];
+            matmul(
+                &mut dv,
+                hd,
+                false,
+                m(p, 1, n),
+                m(go, c, 1),
+                (n, hd, n),
+                1.0,
+                none,
+            )?;
+            let mut dp = vec![0f32; n * n];
+            matmul(
+                &mut dp,
+                n,
+                false,
+                m(go, c, 1),
+                m(v, 1, 3 * c),
+                (n, n, hd),
+                1.0,
+                none,
+            )?;
+            let mut ds = vec![0f32; n * n];
+            softmax_backward_rows(&mut ds, p, &dp, n);
+            // dQ = scale · dS K, dK = scale · dSᵀ Q.
+            let mut dq = vec![0f32; n * hd];
+            matmul(
+                &mut dq,
+                hd,
+                false,
+                m(&ds, n, 1),
+                m(k, 3 * c, 1),
+                (n, hd, n),
+                scale,
+                none,
+            )?;
+            let mut dk = vec![0f32; n * hd];
+            matmul(
+                &mut dk,
+                hd,
+                false,
+                m(&ds, 1, n),
+                m(q, 3 * c, 1),
+                (n, hd, n),
+                scale,
+                none,
+            )?;
+            Ok([dq, dk, dv])
+        })
+        .collect();
+    let mut dqkv = vec![0f32; b * n * 3 * c];
+    for (job, parts) in per.into_iter().enumerate() {
+        let (img, h) = (job / heads, job % heads);
+        for (part, d) in parts?.iter().enumerate() {
+            for (t, row) in d.chunks_exact(hd).enumerate() {
+                let at = (img * n + t) * 3 * c + part * c + h * hd;
+                dqkv[at..at + hd].copy_from_slice(row);
+            }
+        }
+    }
+    Ok(dqkv)
+}
+
+// ---------------------------------------------------------------------------------------------
+// A trained block as one node.
+
+/// The lengths of a block's parameters in [`BlockTrain`]'s flat vector, in its order:
+/// norm1 weight and bias, qkv weight and bias, proj weight and bias, ls1, norm2 weight and
+/// bias, fc1 weight and bias, fc2 weight and bias, ls2 (weights in PyTorch's `[out × in]`).
+pub(crate) fn block_param_lens(c: usize, hidden: usize) -> [usize; 14] {
+    [
+        c,
+        c,
+        3 * c * c,
+        3 * c,
+        c * c,
+        c,
+        c,
+        c,
+        c,
+        hidden * c,
+        hidden,
+        c * hidden,
+        c,
+        c,
+    ]
+}
+
+/// What a trained block's forward keeps for its backward: every product's input, the
+/// attention's probabilities, the residual branches and the MLP's pre-activation.
+#[derive(Debug)]
+struct BlockSaved {
+    n1: Vec<f32>,
+    qkv: Vec<f32>,
+    probs: Vec<Vec<f32>>,
+    att: Vec<f32>,
+    a: Vec<f32>,
+    x1: Vec<f32>,
+    n2: Vec<f32>,
+    u: Vec<f32>,
+    h: Vec<f32>,
+    mlp: Vec<f32>,
+}
+
+/// A pre-norm ViT block with layer scale, `x1 = x + ls1 · proj(attn(qkv(norm1(x))))`, `y =
+/// x1 + ls2 · fc2(gelu(fc1(norm2(x1))))`, as one node of candle's graph whose second argument
+/// is the block's parameters concatenated ([`block_param_lens`]), with its backward written
+/// out. Per layer, each piece is the same kernel as its own op above (the same values, bit for
+/// bit: test `a_trained_block_as_one_op_is_the_ops_of_its_layers`); as one node, candle's
+/// backprop does not give each of the ten intermediate tensors a zeroed gradient buffer and
+/// an add (two passes over `[tokens × 384]` to `[tokens × 1536]` each, and candle's own
+/// thread pool spinning beside ours), and the intermediates are kept in the op.
+#[derive(Debug)]
+pub(crate) struct BlockTrain {
+    heads: usize,
+    hidden: usize,
+    eps: f32,
+    saved: std::sync::Mutex<Option<BlockSaved>>,
+}
+
+impl BlockTrain {
+    pub(crate) fn new(heads: usize, hidden: usize, eps: f32) -> Self {
+        Self {
+            heads,
+            hidden,
+            eps,
+            saved: std::sync::Mutex::new(None),
+        }
+    }
+
+    fn dims(&self, l: &[usize], params: usize) -> candle_core::Result<(usize, usize, usize)> {
+        match *l {
+            [b, n, c]
+                if self.heads > 0
+                    && c % self.heads == 0
+                    && params == block_param_lens(c, self.hidden).iter().sum::<usize>() =>
+            {
+                Ok((b, n, c))
+            }
+            _ => candle_core::bail!(
+                "block: input {l:?} with {params} parameters for {} heads, hidden {}",
+                self.heads,
+                self.hidden
+            ),
+        }
+    }
+}
+
+/// `flat` cut into the block's 14 parameters.
+fn split_params<'a>(flat: &'a [f32], lens: &[usize; 14]) -> [&'a [f32]; 14] {
+    let mut rest = flat;
+    (*lens).map(|l| {
+        let (a, b) = rest.split_at(l);
+        rest = b;
+        a
+    })
+}
+
+impl candle_core::CustomOp2 for BlockTrain {
+    fn name(&self) -> &'static str {
+        "docir-block-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = op_slice(s1, l1, "block input")?;
+        let flat = op_slice(s2, l2, "block parameters")?;
+        let (b, n, c) = self.dims(l1.dims(), flat.len())?;
+        let hid = self.hidden;
+        let [n1w, n1b, qkvw, qkvb, projw, projb, ls1, n2w, n2b, fc1w, fc1b, fc2w, fc2b, ls2] =
+            split_params(flat, &block_param_lens(c, hid));
+        let rows = b * n;
+        let mut n1 = vec![0f32; rows * c];
+        layer_norm_rows(&mut n1, x, n1w, n1b, self.eps);
+        let mut qkv = vec![0f32; rows * 3 * c];
+        linear_train_forward(&mut qkv, &n1, qkvw, qkvb, (rows, c, 3 * c))?;
+        let (att, probs) = attention_train_forward(&qkv, (b, n, c), self.heads)?;
+        let mut a = vec![0f32; rows * c];
+        linear_train_forward(&mut a, &att, projw, projb, (rows, c, c))?;
+        let mut x1 = vec![0f32; rows * c];
+        scaled_residual_rows(&mut x1, x, &a, ls1);
+        let mut n2 = vec![0f32; rows * c];
+        layer_norm_rows(&mut n2, &x1, n2w, n2b, self.eps);
+        let mut u = vec![0f32; rows * hid];
+        linear_train_forward(&mut u, &n2, fc1w, fc1b, (rows, c, hid))?;
+        let mut h = vec![0f32; rows * hid];
+        gelu_into(&mut h, &u);
+        let mut mlp = vec![0f32; rows * c];
+        linear_train_forward(&mut mlp, &h, fc2w, fc2b, (rows, hid, c))?;
+        let mut y = vec![0f32; rows * c];
+        scaled_residual_rows(&mut y, &x1, &mlp, ls2);
+        let saved = BlockSaved {
+            n1,
+            qkv,
+            probs,
+            att,
+            a,
+            x1,
+            n2,
+            u,
+            h,
+            mlp,
+        };
+        *self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("block: state poisoned".into()))? = Some(saved);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        flat: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, n, c) = self.dims(x.dims(), flat.elem_count())?;
+        let (hid, heads, eps) = (self.hidden, self.heads, self.eps);
+        let need_x = x.track_op();
+        let guard = self
+            .saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("block: state poisoned".into()))?;
+        let Some(sv) = guard.as_ref() else {
+            candle_core::bail!("block: backward without its forward");
+        };
+        let (dx, dflat) = with_slices(&[x, flat, g], "block backward", |v| {
+            let (x, flat, g) = (v[0], v[1], v[2]);
+            let lens = block_param_lens(c, hid);
+            let [_, _, qkvw, _, projw, _, ls1, n2w, _, fc1w, _, fc2w, _, ls2] =
+                split_params(flat, &lens);
+            let n1w = &flat[..c];
+            let rows = b * n;
+            let mut dflat = vec![0f32; flat.len()];
+            let mut rest = dflat.as_mut_slice();
+            let mut d: Vec<&mut [f32]> = Vec::with_capacity(14);
+            for l in lens {
+                let (a, r) = rest.split_at_mut(l);
+                d.push(a);
+                rest = r;
+            }
+            let [dn1w, dn1b, dqkvw, dqkvb, dprojw, dprojb, dls1, dn2w, dn2b, dfc1w, dfc1b, dfc2w, dfc2b, dls2] =
+                <[&mut [f32]; 14]>::try_from(d).map_err(|_| extent_error("block gradient"))?;
+            // y = x1 + ls2 · mlp.
+            let mut dmlp = vec![0f32; rows * c];
+            scaled_residual_backward(&mut dmlp, dls2, &sv.mlp, g, ls2);
+            let mut dh = vec![0f32; rows * hid];
+            linear_train_backward(
+                Some(&mut dh),
+                dfc2w,
+                dfc2b,
+                &sv.h,
+                fc2w,
+                &dmlp,
+                (rows, hid, c),
+            )?;
+            let mut du = vec![0f32; rows * hid];
+            gelu_backward_into(&mut du, &sv.u, &dh);
+            let mut dn2 = vec![0f32; rows * c];
+            linear_train_backward(
+                Some(&mut dn2),
+                dfc1w,
+                dfc1b,
+                &sv.n2,
+                fc1w,
+                &du,
+                (rows, c, hid),
+            )?;
+            // x1 feeds norm2 and the residual: its gradient is the sum of both.
+            let mut dx1 = vec![0f32; rows * c];
+            layer_norm_backward_rows(&mut dx1, dn2w, dn2b, &sv.x1, &dn2, n2w, eps);
+            for (d, gv) in dx1.iter_mut().zip(g) {
+                *d += *gv;
+            }
+            // x1 = x + ls1 · a.
+            let mut da = vec![0f32; rows * c];
+            scaled_residual_backward(&mut da, dls1, &sv.a, &dx1, ls1);
+            let mut datt = vec![0f32; rows * c];
+            linear_train_backward(
+                Some(&mut datt),
+                dprojw,
+                dprojb,
+                &sv.att,
+                projw,
+                &da,
+                (rows, c, c),
+            )?;
+            let dqkv = attention_backward(&sv.qkv, &datt, (b, n, c), heads, Some(&sv.probs))?;
+            let mut dn1 = vec![0f32; rows * c];
+            linear_train_backward(
+                Some(&mut dn1),
+                dqkvw,
+                dqkvb,
+                &sv.n1,
+                qkvw,
+                &dqkv,
+                (rows, c, 3 * c),
+            )?;
+            // x feeds norm1 and the residual; norm1's weight and bias need the pass either way.
+            let mut dxn = vec![0f32; rows * c];
+            layer_norm_backward_rows(&mut dxn, dn1w, dn1b, x, &dn1, n1w, eps);
+            let dx = need_x.then(|| {
+                for (d, e) in dxn.iter_mut().zip(&dx1) {
+                    *d += *e;
+                }
+                dxn
+            });
+            Ok((dx, dflat))
+        })?;
+        drop(guard);
+        let dx = match dx {
+            Some(v) => Some(like(v, x)?),
+            None => None,
+        };
+        Ok((dx, Some(like(dflat, flat)?)))
     }
 }
 

@@ -193,10 +193,15 @@ impl Block {
         self.proj.forward_with(&y, fused)
     }
 
-    fn forward(&self, x: &Tensor, fused: bool, bf16: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, fused: bool, bf16: bool, block_op: bool) -> Result<Tensor> {
         if fused {
             if let Some(y) = self.forward_fused(x, bf16)? {
                 return Ok(y);
+            }
+            if block_op {
+                if let Some(y) = self.forward_train_op(x)? {
+                    return Ok(y);
+                }
             }
         }
         let a = self.attention(&self.norm1.forward(x, fused)?, fused)?;
@@ -211,6 +216,53 @@ impl Block {
             fused,
         )?;
         scaled_residual(&x, &m, &self.ls2, fused)
+    }
+
+    /// The block as one differentiable node ([`fused::BlockTrain`]) when a gradient is needed
+    /// and the input and every parameter are f32 on the CPU (all biases present, one layer
+    /// norm epsilon); `None` otherwise.
+    fn forward_train_op(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
+            (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
+        else {
+            return Ok(None);
+        };
+        // The order of `fused::block_param_lens`.
+        let params = [
+            &self.norm1.w,
+            &self.norm1.b,
+            &self.qkv.w,
+            qkv_b,
+            &self.proj.w,
+            proj_b,
+            &self.ls1,
+            &self.norm2.w,
+            &self.norm2.b,
+            &self.fc1.w,
+            fc1_b,
+            &self.fc2.w,
+            fc2_b,
+            &self.ls2,
+        ];
+        let mut all = params.to_vec();
+        all.push(x);
+        if !all.iter().any(|t| t.track_op())
+            || !cpu_f32(&all)
+            || self.norm1.eps != self.norm2.eps
+            || x.rank() != 3
+        {
+            return Ok(None);
+        }
+        let hidden = self.fc1.w.dim(0)?;
+        let flat = Tensor::cat(
+            &params
+                .iter()
+                .map(|t| t.flatten_all())
+                .collect::<candle_core::Result<Vec<_>>>()?,
+            0,
+        )?;
+        let op = fused::BlockTrain::new(self.heads, hidden, self.norm1.eps);
+        Ok(Some(x.contiguous()?.apply_op2(&flat, op)?))
     }
 
     /// The whole block in [`fused::block_forward`] when the input and every parameter are
@@ -377,6 +429,7 @@ pub struct Vit {
     pos_cache: Mutex<Vec<((usize, usize), Tensor)>>,
     fused: bool,
     bf16: bool,
+    block_op: bool,
 }
 
 impl Vit {
@@ -409,6 +462,7 @@ impl Vit {
             pos_cache: Mutex::new(Vec::new()),
             fused: true,
             bf16: false,
+            block_op: true,
         })
     }
 
@@ -434,6 +488,15 @@ impl Vit {
     #[must_use]
     pub fn with_fused_kernels(mut self, on: bool) -> Self {
         self.fused = on;
+        self
+    }
+
+    /// Whether a block whose parameters or input need a gradient runs, with the fused
+    /// kernels, as one node of candle's graph (the default) or as a node per layer: the same
+    /// values bit for bit; for comparisons and benchmarks.
+    #[must_use]
+    pub fn with_block_training_op(mut self, on: bool) -> Self {
+        self.block_op = on;
         self
     }
 
@@ -548,7 +611,7 @@ impl Vit {
         let mut x = tokens.clone();
         let mut taken = Vec::new();
         for i in from..to.min(self.blocks.len()) {
-            x = self.blocks[i].forward(&x, self.fused, self.bf16)?;
+            x = self.blocks[i].forward(&x, self.fused, self.bf16, self.block_op)?;
             if take.contains(&i) {
                 taken.push((i, x.clone()));
             }
@@ -923,6 +986,57 @@ mod fused_tests {
                 gs.get(v.as_tensor()).unwrap(),
             );
             assert!(e < 1e-4, "{name}: gradient differs by {e}");
+        }
+    }
+
+    #[test]
+    fn a_trained_block_as_one_op_is_the_ops_of_its_layers() {
+        // The last two blocks and the final norm trained: the first of them takes a frozen
+        // input (no input gradient), the second a trained one. Same values and gradients,
+        // bit for bit, through one node per block and through a node per layer.
+        let cfg = VitConfig::deploy_small();
+        let mut map = randomised_params(&cfg);
+        let trained = [
+            format!("blocks.{}.", cfg.depth - 2),
+            format!("blocks.{}.", cfg.depth - 1),
+        ];
+        let mut vars = Vec::new();
+        for (name, t) in map.iter_mut() {
+            if trained.iter().any(|p| name.starts_with(p)) || name.starts_with("norm.") {
+                let v = candle_core::Var::from_tensor(t).unwrap();
+                *t = v.as_tensor().clone();
+                vars.push((name.clone(), v));
+            }
+        }
+        let img = randn(&[2, 3, 32, 32], 1.0, 31);
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        let run = |block_op: bool| {
+            let vit = Vit::new(&cfg, &map)
+                .unwrap()
+                .with_block_training_op(block_op);
+            let f = vit.features(&img, &[cfg.depth - 1]).unwrap();
+            let probe = randn(f[0].dims(), 1.0, 32);
+            let g = (&f[0] * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (bits(&f[0]), g)
+        };
+        let ((fa, ga), (fb, gb)) = (run(true), run(false));
+        assert_eq!(fa, fb, "block outputs differ");
+        assert!(vars.len() > 20);
+        for (name, v) in &vars {
+            let (a, b) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
+            assert_eq!(
+                bits(a.unwrap()),
+                bits(b.unwrap()),
+                "{name}: gradient differs"
+            );
         }
     }
 
