@@ -1042,8 +1042,8 @@ impl CustomOp3 for LayerNormTrain {
                 b.len()
             );
         }
-        let mut out = vec![0f32; x.len()];
-        layer_norm_rows(&mut out, x, w, b, self.eps);
+        let mut out = zeros(x.len());
+        layer_norm_rows_par(&mut out, x, w, b, self.eps);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -1057,8 +1057,8 @@ impl CustomOp3 for LayerNormTrain {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let c = w.elem_count();
         let (dx, dw, db) = with_slices(&[x, g, w], "layer norm backward", |s| {
-            let (mut dx, mut dw, mut db) = (vec![0f32; s[0].len()], vec![0f32; c], vec![0f32; c]);
-            layer_norm_backward_rows(&mut dx, &mut dw, &mut db, s[0], s[1], s[2], self.eps);
+            let (mut dx, mut dw, mut db) = (zeros(s[0].len()), vec![0f32; c], vec![0f32; c]);
+            layer_norm_backward_par(&mut dx, &mut dw, &mut db, s[0], s[1], s[2], self.eps);
             Ok((dx, dw, db))
         })?;
         let dx = if x.track_op() {
@@ -1085,8 +1085,8 @@ impl CustomOp1 for GeluErfTrain {
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let dx = with_slices(&[x, g], "gelu backward", |s| {
-            let mut dx = vec![0f32; s[0].len()];
-            gelu_backward_into(&mut dx, s[0], s[1]);
+            let mut dx = zeros(s[0].len());
+            gelu_backward_par(&mut dx, s[0], s[1]);
             Ok(dx)
         })?;
         Ok(Some(like(dx, x)?))
@@ -1173,7 +1173,7 @@ impl CustomOp3 for ScaledResidualTrain {
             candle_core::bail!("scaled residual: {:?} against {:?}", l1.dims(), l2.dims());
         }
         let mut out = vec![0f32; x.len()];
-        scaled_residual_rows(&mut out, x, a, s);
+        scaled_residual_rows_par(&mut out, x, a, s);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -1188,7 +1188,7 @@ impl CustomOp3 for ScaledResidualTrain {
         let c = s.elem_count();
         let (da, ds) = with_slices(&[a, g, s], "scaled residual backward", |v| {
             let (mut da, mut ds) = (vec![0f32; v[0].len()], vec![0f32; c]);
-            scaled_residual_backward(&mut da, &mut ds, v[0], v[1], v[2]);
+            scaled_residual_backward_par(&mut da, &mut ds, v[0], v[1], v[2]);
             Ok((da, ds))
         })?;
         let dx = if x.track_op() { Some(g.clone()) } else { None };
@@ -1225,7 +1225,7 @@ impl CustomOp3 for LinearTrain {
             candle_core::bail!("linear: bias {} for {out} outputs", b.len());
         }
         let rows = x.len() / inp;
-        let mut y = vec![0f32; rows * out];
+        let mut y = zeros(rows * out);
         linear_train_forward(&mut y, x, w, b, (rows, inp, out))?;
         let mut dims = l1.dims().to_vec();
         if let Some(d) = dims.last_mut() {
@@ -1248,7 +1248,7 @@ impl CustomOp3 for LinearTrain {
         let (dx, dw, db) = with_slices(&[x, w, g], "linear backward", |s| {
             let (x, w, g) = (s[0], s[1], s[2]);
             let rows = x.len() / inp.max(1);
-            let mut dx = vec![0f32; if need_x { rows * inp } else { 0 }];
+            let mut dx = zeros(if need_x { rows * inp } else { 0 });
             let (mut dw, mut db) = (vec![0f32; out * inp], vec![0f32; out]);
             let dxs = need_x.then_some(dx.as_mut_slice());
             linear_train_backward(dxs, &mut dw, &mut db, x, w, g, (rows, inp, out))?;
@@ -1314,7 +1314,7 @@ fn linear_train_backward(
         1.0,
         parallelism(),
     )?;
-    column_sums(db, g);
+    column_sums_par(db, g);
     Ok(())
 }
 
@@ -1555,6 +1555,158 @@ fn attention_backward(
 }
 
 // ---------------------------------------------------------------------------------------------
+// The training ops' element-wise passes over rows, in parallel. Chunks are fixed (`PAR_ROWS`
+// rows), and a reduction's partial sums are added in chunk order, so the values do not
+// depend on the thread count. On one thread they ran beside idle cores: at 112² on two
+// threads the main thread's serial passes were a third of the step.
+
+/// Rows per chunk of the parallel passes.
+const PAR_ROWS: usize = 64;
+
+/// A zeroed buffer, filled on every thread when it is large (the zeroing of reused memory was
+/// a serial pass).
+fn zeros(n: usize) -> Vec<f32> {
+    if n < 1 << 16 || rayon::current_num_threads() < 2 {
+        return vec![0f32; n];
+    }
+    let mut v: Vec<f32> = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n]
+        .par_chunks_mut(1 << 14)
+        .for_each(|c| c.fill(core::mem::MaybeUninit::new(0.0)));
+    // SAFETY: the chunks above cover the first n elements and wrote every one of them.
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// `f(i, chunk)` over the chunks of `dst` (`len` floats each), on every thread when the pool
+/// has several, else here: on one thread a hand-off to the pool's worker costs more than these
+/// passes (and leaves the data in another core's cache). The results in chunk order.
+fn chunked<R: Send>(
+    dst: &mut [f32],
+    len: usize,
+    f: impl Fn(usize, &mut [f32]) -> R + Sync + Send,
+) -> Vec<R> {
+    let len = len.max(1);
+    if rayon::current_num_threads() < 2 {
+        dst.chunks_mut(len)
+            .enumerate()
+            .map(|(i, c)| f(i, c))
+            .collect()
+    } else {
+        dst.par_chunks_mut(len)
+            .enumerate()
+            .map(|(i, c)| f(i, c))
+            .collect()
+    }
+}
+
+/// Chunk `i` (of `len` floats) of `src`, as long as `like`.
+fn part<'a>(src: &'a [f32], i: usize, len: usize, like: &[f32]) -> &'a [f32] {
+    &src[i * len..i * len + like.len()]
+}
+
+/// [`gelu_into`] in parallel (element-wise: the same values).
+fn gelu_into_par(dst: &mut [f32], src: &[f32]) {
+    const CHUNK: usize = 1 << 14;
+    chunked(dst, CHUNK, |i, d| gelu_into(d, part(src, i, CHUNK, d)));
+}
+
+/// [`gelu_backward_into`] in parallel (element-wise: the same values).
+fn gelu_backward_par(dx: &mut [f32], x: &[f32], g: &[f32]) {
+    const CHUNK: usize = 1 << 14;
+    chunked(dx, CHUNK, |i, d| {
+        gelu_backward_into(d, part(x, i, CHUNK, d), part(g, i, CHUNK, d))
+    });
+}
+
+/// [`layer_norm_rows`] in parallel (row by row: the same values).
+fn layer_norm_rows_par(dst: &mut [f32], src: &[f32], w: &[f32], b: &[f32], eps: f32) {
+    let rc = PAR_ROWS * w.len();
+    chunked(dst, rc, |i, d| {
+        layer_norm_rows(d, part(src, i, rc, d), w, b, eps)
+    });
+}
+
+/// [`scaled_residual_rows`] in parallel (row by row: the same values).
+fn scaled_residual_rows_par(out: &mut [f32], x: &[f32], a: &[f32], s: &[f32]) {
+    let rc = PAR_ROWS * s.len();
+    chunked(out, rc, |i, o| {
+        scaled_residual_rows(o, part(x, i, rc, o), part(a, i, rc, o), s)
+    });
+}
+
+/// Adds chunk partial sums onto `dst` in chunk order.
+fn add_partials(dst: &mut [f32], parts: impl IntoIterator<Item = Vec<f32>>) {
+    for p in parts {
+        for (d, v) in dst.iter_mut().zip(&p) {
+            *d += *v;
+        }
+    }
+}
+
+/// [`layer_norm_backward_rows`] in parallel chunks: `dx` written, `dw` and `db` added onto
+/// (per chunk, then in chunk order).
+#[allow(clippy::too_many_arguments)]
+fn layer_norm_backward_par(
+    dx: &mut [f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+    x: &[f32],
+    g: &[f32],
+    w: &[f32],
+    eps: f32,
+) {
+    let c = w.len();
+    let rc = PAR_ROWS * c;
+    let parts = chunked(dx, rc, |i, d| {
+        let (mut pw, mut pb) = (vec![0f32; c], vec![0f32; c]);
+        layer_norm_backward_rows(
+            d,
+            &mut pw,
+            &mut pb,
+            part(x, i, rc, d),
+            part(g, i, rc, d),
+            w,
+            eps,
+        );
+        (pw, pb)
+    });
+    let (pw, pb): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+    add_partials(dw, pw);
+    add_partials(db, pb);
+}
+
+/// [`scaled_residual_backward`] in parallel chunks: `da` written, `ds` added onto.
+fn scaled_residual_backward_par(da: &mut [f32], ds: &mut [f32], a: &[f32], g: &[f32], s: &[f32]) {
+    let c = s.len();
+    let rc = PAR_ROWS * c;
+    let parts = chunked(da, rc, |i, d| {
+        let mut p = vec![0f32; c];
+        scaled_residual_backward(d, &mut p, part(a, i, rc, d), part(g, i, rc, d), s);
+        p
+    });
+    add_partials(ds, parts);
+}
+
+/// [`column_sums`] in chunks of rows (in parallel when the pool has several threads), added
+/// onto `dst` in chunk order.
+fn column_sums_par(dst: &mut [f32], g: &[f32]) {
+    let c = dst.len();
+    let rc = (PAR_ROWS * c).max(1);
+    let sum = |g: &[f32]| {
+        let mut p = vec![0f32; c];
+        column_sums(&mut p, g);
+        p
+    };
+    let parts: Vec<Vec<f32>> = if rayon::current_num_threads() < 2 {
+        g.chunks(rc).map(sum).collect()
+    } else {
+        g.par_chunks(rc).map(sum).collect()
+    };
+    add_partials(dst, parts);
+}
+
+// ---------------------------------------------------------------------------------------------
 // A trained block as one node.
 
 /// The lengths of a block's parameters in [`BlockTrain`]'s flat vector, in its order:
@@ -1668,25 +1820,25 @@ impl candle_core::CustomOp2 for BlockTrain {
         let [n1w, n1b, qkvw, qkvb, projw, projb, ls1, n2w, n2b, fc1w, fc1b, fc2w, fc2b, ls2] =
             split_params(flat, &block_param_lens(c, hid));
         let rows = b * n;
-        let mut n1 = vec![0f32; rows * c];
-        layer_norm_rows(&mut n1, x, n1w, n1b, self.eps);
-        let mut qkv = vec![0f32; rows * 3 * c];
+        let mut n1 = zeros(rows * c);
+        layer_norm_rows_par(&mut n1, x, n1w, n1b, self.eps);
+        let mut qkv = zeros(rows * 3 * c);
         linear_train_forward(&mut qkv, &n1, qkvw, qkvb, (rows, c, 3 * c))?;
         let (att, probs) = attention_train_forward(&qkv, (b, n, c), self.heads)?;
-        let mut a = vec![0f32; rows * c];
+        let mut a = zeros(rows * c);
         linear_train_forward(&mut a, &att, projw, projb, (rows, c, c))?;
-        let mut x1 = vec![0f32; rows * c];
-        scaled_residual_rows(&mut x1, x, &a, ls1);
-        let mut n2 = vec![0f32; rows * c];
-        layer_norm_rows(&mut n2, &x1, n2w, n2b, self.eps);
-        let mut u = vec![0f32; rows * hid];
+        let mut x1 = zeros(rows * c);
+        scaled_residual_rows_par(&mut x1, x, &a, ls1);
+        let mut n2 = zeros(rows * c);
+        layer_norm_rows_par(&mut n2, &x1, n2w, n2b, self.eps);
+        let mut u = zeros(rows * hid);
         linear_train_forward(&mut u, &n2, fc1w, fc1b, (rows, c, hid))?;
-        let mut h = vec![0f32; rows * hid];
-        gelu_into(&mut h, &u);
-        let mut mlp = vec![0f32; rows * c];
+        let mut h = zeros(rows * hid);
+        gelu_into_par(&mut h, &u);
+        let mut mlp = zeros(rows * c);
         linear_train_forward(&mut mlp, &h, fc2w, fc2b, (rows, hid, c))?;
-        let mut y = vec![0f32; rows * c];
-        scaled_residual_rows(&mut y, &x1, &mlp, ls2);
+        let mut y = zeros(rows * c);
+        scaled_residual_rows_par(&mut y, &x1, &mlp, ls2);
         let saved = BlockSaved {
             n1,
             qkv,
@@ -1730,7 +1882,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 split_params(flat, &lens);
             let n1w = &flat[..c];
             let rows = b * n;
-            let mut dflat = vec![0f32; flat.len()];
+            let mut dflat = zeros(flat.len());
             let mut rest = dflat.as_mut_slice();
             let mut d: Vec<&mut [f32]> = Vec::with_capacity(14);
             for l in lens {
@@ -1741,9 +1893,9 @@ impl candle_core::CustomOp2 for BlockTrain {
             let [dn1w, dn1b, dqkvw, dqkvb, dprojw, dprojb, dls1, dn2w, dn2b, dfc1w, dfc1b, dfc2w, dfc2b, dls2] =
                 <[&mut [f32]; 14]>::try_from(d).map_err(|_| extent_error("block gradient"))?;
             // y = x1 + ls2 · mlp.
-            let mut dmlp = vec![0f32; rows * c];
-            scaled_residual_backward(&mut dmlp, dls2, &sv.mlp, g, ls2);
-            let mut dh = vec![0f32; rows * hid];
+            let mut dmlp = zeros(rows * c);
+            scaled_residual_backward_par(&mut dmlp, dls2, &sv.mlp, g, ls2);
+            let mut dh = zeros(rows * hid);
             linear_train_backward(
                 Some(&mut dh),
                 dfc2w,
@@ -1753,9 +1905,9 @@ impl candle_core::CustomOp2 for BlockTrain {
                 &dmlp,
                 (rows, hid, c),
             )?;
-            let mut du = vec![0f32; rows * hid];
-            gelu_backward_into(&mut du, &sv.u, &dh);
-            let mut dn2 = vec![0f32; rows * c];
+            let mut du = zeros(rows * hid);
+            gelu_backward_par(&mut du, &sv.u, &dh);
+            let mut dn2 = zeros(rows * c);
             linear_train_backward(
                 Some(&mut dn2),
                 dfc1w,
@@ -1766,15 +1918,18 @@ impl candle_core::CustomOp2 for BlockTrain {
                 (rows, c, hid),
             )?;
             // x1 feeds norm2 and the residual: its gradient is the sum of both.
-            let mut dx1 = vec![0f32; rows * c];
-            layer_norm_backward_rows(&mut dx1, dn2w, dn2b, &sv.x1, &dn2, n2w, eps);
-            for (d, gv) in dx1.iter_mut().zip(g) {
-                *d += *gv;
-            }
+            let mut dx1 = zeros(rows * c);
+            layer_norm_backward_par(&mut dx1, dn2w, dn2b, &sv.x1, &dn2, n2w, eps);
+            chunked(&mut dx1, 1 << 14, |i, d| {
+                let g = part(g, i, 1 << 14, d);
+                for (d, gv) in d.iter_mut().zip(g) {
+                    *d += *gv;
+                }
+            });
             // x1 = x + ls1 · a.
-            let mut da = vec![0f32; rows * c];
-            scaled_residual_backward(&mut da, dls1, &sv.a, &dx1, ls1);
-            let mut datt = vec![0f32; rows * c];
+            let mut da = zeros(rows * c);
+            scaled_residual_backward_par(&mut da, dls1, &sv.a, &dx1, ls1);
+            let mut datt = zeros(rows * c);
             linear_train_backward(
                 Some(&mut datt),
                 dprojw,
@@ -1785,7 +1940,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 (rows, c, c),
             )?;
             let dqkv = attention_backward(&sv.qkv, &datt, (b, n, c), heads, Some(&sv.probs))?;
-            let mut dn1 = vec![0f32; rows * c];
+            let mut dn1 = zeros(rows * c);
             linear_train_backward(
                 Some(&mut dn1),
                 dqkvw,
@@ -1796,12 +1951,15 @@ impl candle_core::CustomOp2 for BlockTrain {
                 (rows, c, 3 * c),
             )?;
             // x feeds norm1 and the residual; norm1's weight and bias need the pass either way.
-            let mut dxn = vec![0f32; rows * c];
-            layer_norm_backward_rows(&mut dxn, dn1w, dn1b, x, &dn1, n1w, eps);
+            let mut dxn = zeros(rows * c);
+            layer_norm_backward_par(&mut dxn, dn1w, dn1b, x, &dn1, n1w, eps);
             let dx = need_x.then(|| {
-                for (d, e) in dxn.iter_mut().zip(&dx1) {
-                    *d += *e;
-                }
+                chunked(&mut dxn, 1 << 14, |i, d| {
+                    let e = part(&dx1, i, 1 << 14, d);
+                    for (d, e) in d.iter_mut().zip(e) {
+                        *d += *e;
+                    }
+                });
                 dxn
             });
             Ok((dx, dflat))

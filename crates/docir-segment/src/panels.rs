@@ -97,24 +97,41 @@ impl PackedF32 {
         }
         let panels = n.div_ceil(COLS);
         let mut data = vec![0f32; panels * k * COLS];
-        if rs <= cs {
-            // Columns of `b` are contiguous (`wᵀ` of a weight): read them in order; a panel's
-            // writes (one 64-byte line per input) stay in L1 across its 16 columns.
-            for j in 0..n {
-                let panel = &mut data[j / COLS * k * COLS..][..k * COLS];
-                for (t, d) in panel.chunks_exact_mut(COLS).enumerate() {
-                    d[j % COLS] = b[rs * t + cs * j];
+        // Groups of 4 panels (64 columns) on every thread where the pool has several (a
+        // serial copy beside an idle core cost 3 % of a two-thread fine-tuning step); inside
+        // a group, `b` is read in its contiguous direction.
+        const GROUP: usize = 4;
+        let fill = |(gi, group): (usize, &mut [f32])| {
+            let p0 = gi * GROUP;
+            let np = group.len() / (k * COLS);
+            if rs <= cs {
+                // Columns of `b` are contiguous (`wᵀ` of a weight): read them in order; a
+                // panel's writes (one 64-byte line per input) stay in L1 across its columns.
+                for j in p0 * COLS..((p0 + np) * COLS).min(n) {
+                    let panel = &mut group[(j / COLS - p0) * k * COLS..][..k * COLS];
+                    for (t, d) in panel.chunks_exact_mut(COLS).enumerate() {
+                        d[j % COLS] = b[rs * t + cs * j];
+                    }
                 }
-            }
-        } else {
-            for t in 0..k {
-                for p in 0..panels {
-                    let d = &mut data[(p * k + t) * COLS..][..COLS];
-                    for (j, d) in d.iter_mut().enumerate().take(n - p * COLS) {
-                        *d = b[rs * t + cs * (p * COLS + j)];
+            } else {
+                // Rows of `b` are contiguous: row by row across the group's panels.
+                for t in 0..k {
+                    for q in 0..np {
+                        let p = p0 + q;
+                        let d = &mut group[(q * k + t) * COLS..][..COLS];
+                        for (j, d) in d.iter_mut().enumerate().take(n - p * COLS) {
+                            *d = b[rs * t + cs * (p * COLS + j)];
+                        }
                     }
                 }
             }
+        };
+        if rayon::current_num_threads() < 2 {
+            data.chunks_mut(GROUP * k * COLS).enumerate().for_each(fill);
+        } else {
+            data.par_chunks_mut(GROUP * k * COLS)
+                .enumerate()
+                .for_each(fill);
         }
         Some(Self {
             data,
