@@ -221,29 +221,31 @@ impl Block {
     /// The block as one differentiable node ([`fused::BlockTrain`]) when a gradient is needed
     /// and the input and every parameter are f32 on the CPU (all biases present, one layer
     /// norm epsilon); `None` otherwise.
-    fn forward_train_op(&self, x: &Tensor) -> Result<Option<Tensor>> {
-        let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
-            (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
-        else {
-            return Ok(None);
-        };
-        // The order of `fused::block_param_lens`.
-        let params = [
+    /// The block's 14 parameters in the order of [`fused::block_param_lens`]; `None` if a
+    /// layer has no bias.
+    fn params(&self) -> Option<[&Tensor; 14]> {
+        Some([
             &self.norm1.w,
             &self.norm1.b,
             &self.qkv.w,
-            qkv_b,
+            self.qkv.b.as_ref()?,
             &self.proj.w,
-            proj_b,
+            self.proj.b.as_ref()?,
             &self.ls1,
             &self.norm2.w,
             &self.norm2.b,
             &self.fc1.w,
-            fc1_b,
+            self.fc1.b.as_ref()?,
             &self.fc2.w,
-            fc2_b,
+            self.fc2.b.as_ref()?,
             &self.ls2,
-        ];
+        ])
+    }
+
+    fn forward_train_op(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let Some(params) = self.params() else {
+            return Ok(None);
+        };
         let mut all = params.to_vec();
         all.push(x);
         if !all.iter().any(|t| t.track_op())
@@ -285,29 +287,13 @@ impl Block {
     }
 
     fn forward_fused(&self, x: &Tensor, bf16: bool) -> Result<Option<Tensor>> {
-        let (Some(qkv_b), Some(proj_b), Some(fc1_b), Some(fc2_b)) =
-            (&self.qkv.b, &self.proj.b, &self.fc1.b, &self.fc2.b)
-        else {
+        let Some(params) = self.params() else {
             return Ok(None);
         };
         let (b, n, c) = x.dims3()?;
-        let tensors = [
-            x,
-            &self.norm1.w,
-            &self.norm1.b,
-            &self.qkv.w,
-            qkv_b,
-            &self.proj.w,
-            proj_b,
-            &self.ls1,
-            &self.norm2.w,
-            &self.norm2.b,
-            &self.fc1.w,
-            fc1_b,
-            &self.fc2.w,
-            fc2_b,
-            &self.ls2,
-        ];
+        // x, then the parameters: `s[1..]` below follows `fused::block_param_lens`.
+        let mut tensors = [x; 15];
+        tensors[1..].copy_from_slice(&params);
         if tensors
             .iter()
             .any(|t| t.track_op() || !t.device().is_cpu() || t.dtype() != DType::F32)
@@ -326,7 +312,6 @@ impl Block {
                 ])
             })
             .as_ref();
-        let mut tensors = tensors;
         if let Some(wt) = wt {
             for (i, w) in [3, 5, 10, 12].into_iter().zip(wt) {
                 tensors[i] = w;
