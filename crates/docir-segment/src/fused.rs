@@ -486,68 +486,59 @@ fn attention(
     let hd = c / heads;
     let scale = 1.0 / (hd as f32).sqrt();
     let bf16 = bf16 && crate::amx::available();
+    if qkv.len() < b * n * 3 * c || out.len() < b * n * c {
+        return Err(extent_error("attention"));
+    }
     let per: Vec<candle_core::Result<Vec<f32>>> = (0..b * heads)
         .into_par_iter()
         .map(|job| {
-            let (img, h) = (job / heads, job % heads);
-            let base = img * n * 3 * c + h * hd;
-            let q = qkv.get(base..).ok_or_else(|| extent_error("q"))?;
-            let k = qkv.get(base + c..).ok_or_else(|| extent_error("k"))?;
-            let v = qkv.get(base + 2 * c..).ok_or_else(|| extent_error("v"))?;
             if bf16 {
+                let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
                 return attention_head_bf16(q, k, v, n, hd, 3 * c, scale);
             }
-            let mut s = vec![0f32; n * n];
-            matmul(
-                &mut s,
-                n,
-                false,
-                Mat {
-                    data: q,
-                    rs: 3 * c,
-                    cs: 1,
-                },
-                Mat {
-                    data: k,
-                    rs: 1,
-                    cs: 3 * c,
-                },
-                (n, n, hd),
-                scale,
-                Parallelism::None,
-            )?;
-            softmax_rows(&mut s, n);
-            let mut o = vec![0f32; n * hd];
-            matmul(
-                &mut o,
-                hd,
-                false,
-                Mat {
-                    data: &s,
-                    rs: n,
-                    cs: 1,
-                },
-                Mat {
-                    data: v,
-                    rs: 3 * c,
-                    cs: 1,
-                },
-                (n, hd, n),
-                1.0,
-                Parallelism::None,
-            )?;
-            Ok(o)
+            head_forward(qkv, job, (n, c), heads).map(|(o, _)| o)
         })
         .collect();
-    for (job, o) in per.into_iter().enumerate() {
-        let o = o?;
+    let per = per.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
+    scatter_heads(out, &per, (n, c), heads);
+    Ok(())
+}
+
+/// One head's `(O, P)` (job `image · heads + head`): `P = softmax(Q Kᵀ / √hd)`, `O = P V`
+/// (`n × hd`).
+fn head_forward(
+    qkv: &[f32],
+    job: usize,
+    (n, c): (usize, usize),
+    heads: usize,
+) -> candle_core::Result<(Vec<f32>, Vec<f32>)> {
+    let hd = c / heads;
+    let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
+    let p = head_probs(q, k, n, hd, c)?;
+    let mut o = vec![0f32; n * hd];
+    matmul(
+        &mut o,
+        hd,
+        false,
+        m(&p, n, 1),
+        m(v, 3 * c, 1),
+        (n, hd, n),
+        1.0,
+        Parallelism::None,
+    )?;
+    Ok((o, p))
+}
+
+/// The heads' outputs (`n × hd` each, in job order) into `out [b·n × c]`.
+fn scatter_heads(out: &mut [f32], per: &[Vec<f32>], (n, c): (usize, usize), heads: usize) {
+    let hd = c / heads;
+    for (job, o) in per.iter().enumerate() {
         let (img, h) = (job / heads, job % heads);
         for (t, row) in o.chunks_exact(hd).enumerate() {
             let at = (img * n + t) * c + h * hd;
             out[at..at + hd].copy_from_slice(row);
         }
     }
-    Ok(())
 }
 
 /// One head's `softmax(scale · Q Kᵀ) V` with both products in bf16 on AMX tiles: `q`, `k`,
@@ -1421,40 +1412,20 @@ fn attention_train_forward(
     (b, n, c): (usize, usize, usize),
     heads: usize,
 ) -> candle_core::Result<(Vec<f32>, Vec<Vec<f32>>)> {
-    let hd = c / heads;
     if qkv.len() != b * n * 3 * c {
         return Err(extent_error("attention qkv"));
     }
     let per: Vec<candle_core::Result<(Vec<f32>, Vec<f32>)>> = (0..b * heads)
         .into_par_iter()
-        .map(|job| {
-            let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
-            let p = head_probs(q, k, n, hd, c)?;
-            let mut o = vec![0f32; n * hd];
-            matmul(
-                &mut o,
-                hd,
-                false,
-                m(&p, n, 1),
-                m(v, 3 * c, 1),
-                (n, hd, n),
-                1.0,
-                Parallelism::None,
-            )?;
-            Ok((o, p))
-        })
+        .map(|job| head_forward(qkv, job, (n, c), heads))
         .collect();
+    let (outs, probs): (Vec<_>, Vec<_>) = per
+        .into_iter()
+        .collect::<candle_core::Result<Vec<_>>>()?
+        .into_iter()
+        .unzip();
     let mut out = vec![0f32; b * n * c];
-    let mut probs = Vec::with_capacity(b * heads);
-    for (job, r) in per.into_iter().enumerate() {
-        let (o, p) = r?;
-        let (img, h) = (job / heads, job % heads);
-        for (t, row) in o.chunks_exact(hd).enumerate() {
-            let at = (img * n + t) * c + h * hd;
-            out[at..at + hd].copy_from_slice(row);
-        }
-        probs.push(p);
-    }
+    scatter_heads(&mut out, &outs, (n, c), heads);
     Ok((out, probs))
 }
 
