@@ -353,7 +353,10 @@ fn backward(a: &Args) -> Result<()> {
         }
     }
     let vit = Vit::new(&cfg, &params)?;
-    let per_layer = Vit::new(&cfg, &params)?.with_block_training_op(false);
+    let per_layer = a
+        .reference
+        .then(|| Vit::new(&cfg, &params).map(|v| v.with_block_training_op(false)))
+        .transpose()?;
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
     println!("| input | batch | blocks trained | candle ms / step (forward + backward) |");
@@ -391,8 +394,8 @@ fn backward(a: &Args) -> Result<()> {
         let (mut runs, mut runs_ref) = (Vec::new(), Vec::new());
         for _ in 0..a.reps.max(1) {
             runs.push(timed(&vit)?);
-            if a.reference {
-                runs_ref.push(timed(&per_layer)?);
+            if let Some(per_layer) = &per_layer {
+                runs_ref.push(timed(per_layer)?);
             }
         }
         let ms = median(runs);

@@ -1163,7 +1163,7 @@ impl CustomOp3 for ScaledResidualTrain {
         if l1.dims() != l2.dims() {
             candle_core::bail!("scaled residual: {:?} against {:?}", l1.dims(), l2.dims());
         }
-        let mut out = vec![0f32; x.len()];
+        let mut out = zeros(x.len());
         scaled_residual_rows_par(&mut out, x, a, s);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -1295,7 +1295,8 @@ fn linear_train_backward(
             parallelism(),
         )?;
     }
-    matmul_train(
+    // gᵀ · x reads g transposed: always `gemm` (see `matmul_train`).
+    matmul(
         dw,
         inp,
         false,
@@ -1528,8 +1529,8 @@ fn attention_backward(
 // ---------------------------------------------------------------------------------------------
 // The training ops' element-wise passes over rows, in parallel. Chunks are fixed (`PAR_ROWS`
 // rows), and a reduction's partial sums are added in chunk order, so the values do not
-// depend on the thread count. On one thread they ran beside idle cores: at 112² on two
-// threads the main thread's serial passes were a third of the step.
+// depend on the thread count. Run on the main thread alone, they left the other core idle:
+// at 112² on two threads they were a third of the step.
 
 /// Rows per chunk of the parallel passes.
 const PAR_ROWS: usize = 64;
@@ -1772,6 +1773,27 @@ fn split_params<'a>(flat: &'a [f32], lens: &[usize; 14]) -> [&'a [f32]; 14] {
     })
 }
 
+/// [`split_params`] for the parameters' gradient.
+fn split_params_mut<'a>(flat: &'a mut [f32], lens: &[usize; 14]) -> [&'a mut [f32]; 14] {
+    let mut rest = flat;
+    (*lens).map(|l| {
+        let (a, b) = core::mem::take(&mut rest).split_at_mut(l);
+        rest = b;
+        a
+    })
+}
+
+/// `dst += src`, element-wise on every thread (the same values).
+fn add_into_par(dst: &mut [f32], src: &[f32]) {
+    const CHUNK: usize = 1 << 14;
+    chunked(dst, CHUNK, |i, d| {
+        let src = part(src, i, CHUNK, d);
+        for (d, v) in d.iter_mut().zip(src) {
+            *d += *v;
+        }
+    });
+}
+
 impl candle_core::CustomOp2 for BlockTrain {
     fn name(&self) -> &'static str {
         "docir-block-train"
@@ -1849,20 +1871,12 @@ impl candle_core::CustomOp2 for BlockTrain {
         let (dx, dflat) = with_slices(&[x, flat, g], "block backward", |v| {
             let (x, flat, g) = (v[0], v[1], v[2]);
             let lens = block_param_lens(c, hid);
-            let [_, _, qkvw, _, projw, _, ls1, n2w, _, fc1w, _, fc2w, _, ls2] =
+            let [n1w, _, qkvw, _, projw, _, ls1, n2w, _, fc1w, _, fc2w, _, ls2] =
                 split_params(flat, &lens);
-            let n1w = &flat[..c];
             let rows = b * n;
             let mut dflat = zeros(flat.len());
-            let mut rest = dflat.as_mut_slice();
-            let mut d: Vec<&mut [f32]> = Vec::with_capacity(14);
-            for l in lens {
-                let (a, r) = rest.split_at_mut(l);
-                d.push(a);
-                rest = r;
-            }
             let [dn1w, dn1b, dqkvw, dqkvb, dprojw, dprojb, dls1, dn2w, dn2b, dfc1w, dfc1b, dfc2w, dfc2b, dls2] =
-                <[&mut [f32]; 14]>::try_from(d).map_err(|_| extent_error("block gradient"))?;
+                split_params_mut(&mut dflat, &lens);
             // y = x1 + ls2 · mlp.
             let mut dmlp = zeros(rows * c);
             scaled_residual_backward_par(&mut dmlp, dls2, &sv.mlp, g, ls2);
@@ -1891,12 +1905,7 @@ impl candle_core::CustomOp2 for BlockTrain {
             // x1 feeds norm2 and the residual: its gradient is the sum of both.
             let mut dx1 = zeros(rows * c);
             layer_norm_backward_par(&mut dx1, dn2w, dn2b, &sv.x1, &dn2, n2w, eps);
-            chunked(&mut dx1, 1 << 14, |i, d| {
-                let g = part(g, i, 1 << 14, d);
-                for (d, gv) in d.iter_mut().zip(g) {
-                    *d += *gv;
-                }
-            });
+            add_into_par(&mut dx1, g);
             // x1 = x + ls1 · a.
             let mut da = zeros(rows * c);
             scaled_residual_backward_par(&mut da, dls1, &sv.a, &dx1, ls1);
@@ -1925,12 +1934,7 @@ impl candle_core::CustomOp2 for BlockTrain {
             let mut dxn = zeros(rows * c);
             layer_norm_backward_par(&mut dxn, dn1w, dn1b, x, &dn1, n1w, eps);
             let dx = need_x.then(|| {
-                chunked(&mut dxn, 1 << 14, |i, d| {
-                    let e = part(&dx1, i, 1 << 14, d);
-                    for (d, e) in d.iter_mut().zip(e) {
-                        *d += *e;
-                    }
-                });
+                add_into_par(&mut dxn, &dx1);
                 dxn
             });
             Ok((dx, dflat))

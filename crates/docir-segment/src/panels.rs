@@ -226,27 +226,38 @@ pub(crate) fn rows_product(
             )
         }
     };
-    if threads > 1 && rows > ROWS {
-        // Blocks of whole tiles, at least one per thread.
-        let per = rows.div_ceil(threads).div_ceil(ROWS) * ROWS;
-        let rb = per.min(BLOCK_ROWS);
-        dst.par_chunks_mut(rb * out)
-            .enumerate()
-            .for_each(|(bi, d)| block(bi * rb, d));
-    } else {
-        dst.chunks_mut(BLOCK_ROWS * out)
-            .enumerate()
-            .for_each(|(bi, d)| block(bi * BLOCK_ROWS, d));
-    }
+    row_blocks(dst, out, rows, BLOCK_ROWS, threads, block);
     Ok(())
 }
 
-/// Input features per pass of the general product: a tile's panel slice (`KC × 16` floats)
-/// stays in L1 and a block's rows (`BLOCK_ROWS × KC`) in L2 for long sums (a weight
-/// gradient sums over every token of the batch).
+/// `block(first_row, its rows of dst)` over blocks of at most `max` of the `rows` rows of `dst`
+/// (`stride` floats apart), on `threads` threads when there are several: blocks of whole tiles,
+/// at least one per thread.
+fn row_blocks(
+    dst: &mut [f32],
+    stride: usize,
+    rows: usize,
+    max: usize,
+    threads: usize,
+    block: impl Fn(usize, &mut [f32]) + Sync + Send,
+) {
+    if threads > 1 && rows > ROWS {
+        let rb = (rows.div_ceil(threads).div_ceil(ROWS) * ROWS).min(max);
+        dst.par_chunks_mut(rb * stride)
+            .enumerate()
+            .for_each(|(bi, d)| block(bi * rb, d));
+    } else {
+        dst.chunks_mut(max * stride)
+            .enumerate()
+            .for_each(|(bi, d)| block(bi * max, d));
+    }
+}
+
+/// Input features per pass of the general product: a tile's panel slice (`KC × 16` floats,
+/// 32 KiB) stays in L1 and a block's rows (`GENERAL_ROWS × KC`, 48 KiB) in L2 however long
+/// the sum.
 const KC: usize = 512;
-/// Rows per block of the general product (its passes are twice as long as [`BLOCK_ROWS`]'s
-/// rows are for inference).
+/// Rows per block of the general product (half of [`BLOCK_ROWS`]: its passes are longer).
 const GENERAL_ROWS: usize = 24;
 
 /// The general product for training: `dst[m × n] (row stride dst_rs) = (accumulate ? dst :
@@ -309,21 +320,7 @@ pub(crate) fn matmul(
             )
         }
     };
-    let per = if threads > 1 && m > ROWS {
-        m.div_ceil(threads).div_ceil(ROWS) * ROWS
-    } else {
-        m
-    };
-    let rb = per.min(GENERAL_ROWS);
-    if threads > 1 && m > ROWS {
-        dst.par_chunks_mut(rb * dst_rs)
-            .enumerate()
-            .for_each(|(bi, d)| block(bi * rb, d));
-    } else {
-        dst.chunks_mut(rb * dst_rs)
-            .enumerate()
-            .for_each(|(bi, d)| block(bi * rb, d));
-    }
+    row_blocks(dst, dst_rs, m, GENERAL_ROWS, threads, block);
     Ok(())
 }
 

@@ -218,9 +218,6 @@ impl Block {
         scaled_residual(&x, &m, &self.ls2, fused)
     }
 
-    /// The block as one differentiable node ([`fused::BlockTrain`]) when a gradient is needed
-    /// and the input and every parameter are f32 on the CPU (all biases present, one layer
-    /// norm epsilon); `None` otherwise.
     /// The block's 14 parameters in the order of [`fused::block_param_lens`]; `None` if a
     /// layer has no bias.
     fn params(&self) -> Option<[&Tensor; 14]> {
@@ -242,6 +239,9 @@ impl Block {
         ])
     }
 
+    /// The block as one differentiable node ([`fused::BlockTrain`]) when a gradient is needed
+    /// and the input and every parameter are f32 on the CPU (all biases present, one layer
+    /// norm epsilon); `None` otherwise.
     fn forward_train_op(&self, x: &Tensor) -> Result<Option<Tensor>> {
         let Some(params) = self.params() else {
             return Ok(None);
