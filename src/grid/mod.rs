@@ -1263,18 +1263,32 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
-/// The markdown table in the paper's layout: a block per target variant, a row per method, a
-/// column per (task, scene); each cell `mean ± std (n seeds) [paper]`, `–` where no run has
-/// finished.
-pub fn results_markdown(spec: &GridSpec) -> String {
-    let runs = spec.runs();
-    let done: Vec<(RunKey, RunResult)> = runs
+/// The finished runs of a spec with their test success, in the spec's order.
+fn finished(spec: &GridSpec) -> Vec<(RunKey, f64)> {
+    spec.runs()
         .iter()
         .filter_map(|k| match run_state(spec, k) {
-            RunState::Done(r) => Some((*k, *r)),
+            RunState::Done(r) => Some((*k, r.success)),
             _ => None,
         })
-        .collect();
+        .collect()
+}
+
+/// The successes of a cell's finished runs of one method.
+fn cell_successes(done: &[(RunKey, f64)], c: &Cell, method: Method) -> Vec<f64> {
+    done.iter()
+        .filter(|(k, _)| k.cell() == *c && k.method == method)
+        .map(|(_, s)| *s)
+        .collect()
+}
+
+/// The markdown table in the paper's layout: a block per target variant, a row per method, a
+/// column per (task, scene); each cell `mean ± std (n seeds) [paper]`, `–` where no run has
+/// finished. Then, where the spec has the paper's baselines, the paper's comparisons checked
+/// against the finished runs ([`comparisons_markdown`]).
+pub fn results_markdown(spec: &GridSpec) -> String {
+    let runs = spec.runs();
+    let done = finished(spec);
     let mut cols: Vec<(TaskKind, [usize; 2])> = Vec::new();
     for k in &runs {
         let c = (k.task, [k.cubes, k.plates]);
@@ -1305,22 +1319,13 @@ pub fn results_markdown(spec: &GridSpec) -> String {
             let method = parse_method(m).unwrap_or(Method::Docir);
             md.push_str(&format!("| {} |", method.name()));
             for (task, s) in &cols {
-                let v: Vec<f64> = done
-                    .iter()
-                    .filter(|(k, _)| {
-                        k.task == *task
-                            && k.target == target
-                            && [k.cubes, k.plates] == *s
-                            && k.method == method
-                    })
-                    .map(|(_, r)| r.success)
-                    .collect();
                 let cell = Cell {
                     task: *task,
                     target,
                     cubes: s[0],
                     plates: s[1],
                 };
+                let v = cell_successes(&done, &cell, method);
                 let paper = paper_number(&cell, method)
                     .map(|p| format!(" [{p:.2}]"))
                     .unwrap_or_default();
@@ -1339,6 +1344,163 @@ pub fn results_markdown(spec: &GridSpec) -> String {
          episodes, mean ± std over the finished seeds (their number in parentheses); the \
          paper's number in brackets.\n",
     );
+    let cmp = comparisons_markdown(&runs, &done);
+    if !cmp.is_empty() {
+        md.push('\n');
+        md.push_str(&cmp);
+    }
+    md
+}
+
+/// How far below another method's mean success ours may fall and still count as at least
+/// as good: two test episodes in a hundred.
+pub const ORDER_TOLERANCE: f64 = 0.02;
+
+/// A mean success further than this from the paper's number is named beside the comparisons.
+pub const FAR_FROM_PAPER: f64 = 0.25;
+
+/// Below this mean success a method has failed a cell (the paper's Flat Place is at most 0.12).
+pub const FAILED_BELOW: f64 = 0.2;
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| mean_std(v).0)
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or_else(|| "–".to_string(), |x| format!("{x:.2}"))
+}
+
+/// The comparisons the paper draws, checked against finished runs (empty when no cell has
+/// two of DOCIR, OCR and Flat finished):
+/// - per cell, each pair the paper orders as `a ≥ b`: whether ours holds it (mean `a` +
+///   [`ORDER_TOLERANCE`] ≥ mean `b`); a pair the paper has the other way round is shown, not
+///   judged;
+/// - OCR under a varying target falls as the scene grows: every larger finished scene at most
+///   half of its (2, 1) success (or under [`FAILED_BELOW`]);
+/// - Flat fails Place: every finished Flat Place cell under [`FAILED_BELOW`].
+pub fn comparisons_markdown(runs: &[RunKey], done: &[(RunKey, f64)]) -> String {
+    const METHODS: [Method; 3] = [Method::Docir, Method::Ocr, Method::Flat];
+    let mut cells: Vec<Cell> = Vec::new();
+    for k in runs {
+        if METHODS.contains(&k.method) && !cells.contains(&k.cell()) {
+            cells.push(k.cell());
+        }
+    }
+    let ours = |c: &Cell, m: Method| mean(&cell_successes(done, c, m));
+    let mut rows = String::new();
+    for c in &cells {
+        let o = METHODS.map(|m| ours(c, m));
+        if o.iter().flatten().count() < 2 {
+            continue;
+        }
+        let p = METHODS.map(|m| paper_number(c, m));
+        let pair = |a: usize, b: usize| -> String {
+            let (Some(pa), Some(pb)) = (p[a], p[b]) else {
+                return "–".into();
+            };
+            let (Some(oa), Some(ob)) = (o[a], o[b]) else {
+                return "–".into();
+            };
+            let holds = oa + ORDER_TOLERANCE >= ob;
+            match (pa >= pb, holds) {
+                (true, true) => "✓".into(),
+                (true, false) => format!("**✗** ({oa:.2} < {ob:.2})"),
+                (false, true) => format!("paper below ({pa:.2} < {pb:.2}); ours ≥"),
+                (false, false) => format!("paper below ({pa:.2} < {pb:.2}); ours below too"),
+            }
+        };
+        let far: Vec<String> = METHODS
+            .iter()
+            .zip(o.iter().zip(&p))
+            .filter_map(|(m, (o, p))| {
+                let d = (*o)? - (*p)?;
+                (d.abs() > FAR_FROM_PAPER).then(|| format!("{} {d:+.2}", m.name()))
+            })
+            .collect();
+        rows.push_str(&format!(
+            "| {} {} ({}, {}) | {} | {} | {} | {} | {} | {} |\n",
+            task_name(c.task),
+            target_name(c.target),
+            c.cubes,
+            c.plates,
+            o.map(fmt_opt).join(" / "),
+            p.map(fmt_opt).join(" / "),
+            pair(0, 1),
+            pair(1, 2),
+            pair(0, 2),
+            if far.is_empty() {
+                "–".to_string()
+            } else {
+                far.join(", ")
+            },
+        ));
+    }
+    if rows.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "### The paper's comparisons, checked\n\n\
+         | cell | ours: DOCIR / OCR / Flat | paper | DOCIR ≥ OCR | OCR ≥ Flat | DOCIR ≥ Flat | off the paper |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    md.push_str(&rows);
+    md.push_str(&format!(
+        "\nA pair the paper orders `a ≥ b` holds here when ours is `a + {ORDER_TOLERANCE} ≥ b` \
+         (mean test success; two episodes in a hundred); a pair the paper has the other way \
+         round is shown, not judged. *Off the paper*: a method whose mean is more than \
+         {FAR_FROM_PAPER} from the paper's number, and by how much.\n\n\
+         | trend | paper | ours | holds |\n|---|---|---|---|\n"
+    ));
+    let mut trends = 0;
+    for task in [TaskKind::Pick, TaskKind::Place] {
+        let row: Vec<&Cell> = cells
+            .iter()
+            .filter(|c| c.task == task && c.target == TargetMode::Varying)
+            .collect();
+        let o: Vec<Option<f64>> = row.iter().map(|c| ours(c, Method::Ocr)).collect();
+        let Some(&Some(first)) = o.first() else {
+            continue;
+        };
+        let later: Vec<f64> = o.iter().skip(1).flatten().copied().collect();
+        if later.is_empty() {
+            continue;
+        }
+        let falls = later.iter().all(|&x| x <= first / 2.0 || x < FAILED_BELOW);
+        let p: Vec<String> = row
+            .iter()
+            .map(|c| fmt_opt(paper_number(c, Method::Ocr)))
+            .collect();
+        let o: Vec<String> = o.into_iter().map(fmt_opt).collect();
+        md.push_str(&format!(
+            "| OCR collapses with more objects: {}, varying target, by scene | {} | {} | {} |\n",
+            task_name(task),
+            p.join(", "),
+            o.join(", "),
+            if falls {
+                "yes".to_string()
+            } else {
+                format!("**no**: a larger scene above half of (2, 1)'s {first:.2}")
+            }
+        ));
+        trends += 1;
+    }
+    let flat_place: Vec<f64> = cells
+        .iter()
+        .filter(|c| c.task == TaskKind::Place)
+        .filter_map(|c| ours(c, Method::Flat))
+        .collect();
+    if !flat_place.is_empty() {
+        let worst = flat_place.iter().copied().fold(f64::MIN, f64::max);
+        md.push_str(&format!(
+            "| Flat fails Place (under {FAILED_BELOW}) | at most 0.12 | at most {worst:.2} ({} cells) | {} |\n",
+            flat_place.len(),
+            if worst < FAILED_BELOW { "yes" } else { "**no**" }
+        ));
+        trends += 1;
+    }
+    if trends == 0 {
+        md.push_str("| (no trend has its runs yet) | | | |\n");
+    }
     md
 }
 
@@ -1764,6 +1926,75 @@ time = "01:00:00"
         ] {
             assert!(Cell::parse(bad).is_err(), "{bad}");
         }
+    }
+
+    fn key(task: TaskKind, target: TargetMode, scene: (usize, usize), method: Method) -> RunKey {
+        RunKey {
+            task,
+            target,
+            cubes: scene.0,
+            plates: scene.1,
+            method,
+            seed: 1,
+        }
+    }
+
+    #[test]
+    fn the_paper_comparisons_are_judged_where_the_paper_orders_them() {
+        use TargetMode::{Fixed, Varying};
+        use TaskKind::{Pick, Place};
+        let done = [
+            // Pick varying (2,1): DOCIR ≥ OCR ≥ Flat holds.
+            (key(Pick, Varying, (2, 1), Method::Docir), 0.98),
+            (key(Pick, Varying, (2, 1), Method::Ocr), 0.95),
+            (key(Pick, Varying, (2, 1), Method::Flat), 0.00),
+            // Pick varying (3,2): OCR above DOCIR beyond the tolerance, and OCR does not fall.
+            (key(Pick, Varying, (3, 2), Method::Docir), 0.90),
+            (key(Pick, Varying, (3, 2), Method::Ocr), 0.95),
+            // Place fixed (5,4): the paper has OCR (0.56) above DOCIR (0.52): shown, not judged.
+            (key(Place, Fixed, (5, 4), Method::Docir), 0.97),
+            (key(Place, Fixed, (5, 4), Method::Ocr), 0.60),
+            (key(Place, Fixed, (5, 4), Method::Flat), 0.30),
+            // Only DOCIR: no row.
+            (key(Pick, Fixed, (2, 1), Method::Docir), 1.00),
+        ];
+        let runs: Vec<RunKey> = done.iter().map(|(k, _)| *k).collect();
+        let md = comparisons_markdown(&runs, &done);
+        let line = |cell: &str| {
+            md.lines()
+                .find(|l| l.starts_with(&format!("| {cell} |")))
+                .unwrap_or_else(|| panic!("no row {cell}:\n{md}"))
+                .to_string()
+        };
+        assert_eq!(
+            line("pick varying (2, 1)"),
+            "| pick varying (2, 1) | 0.98 / 0.95 / 0.00 | 0.95 / 0.56 / 0.15 | ✓ | ✓ | ✓ | ocr +0.39 |"
+        );
+        assert!(line("pick varying (3, 2)").contains("**✗** (0.90 < 0.95) | – | – | ocr +0.46 |"));
+        assert!(line("place fixed (5, 4)")
+            .contains("| paper below (0.52 < 0.56); ours ≥ | ✓ | ✓ | docir +0.45, flat +0.28 |"));
+        assert!(!md.contains("| pick fixed (2, 1) |"), "{md}");
+        assert!(md.contains("| OCR collapses with more objects: pick, varying target, by scene | 0.56, 0.49 | 0.95, 0.95 | **no**"));
+        assert!(md.contains(
+            "| Flat fails Place (under 0.2) | at most 0.12 | at most 0.30 (1 cells) | **no** |"
+        ));
+        // A tie within the tolerance holds; OCR falling to nothing is the paper's collapse.
+        let done = [
+            (key(Pick, Varying, (2, 1), Method::Docir), 0.94),
+            (key(Pick, Varying, (2, 1), Method::Ocr), 0.95),
+            (key(Pick, Varying, (3, 2), Method::Ocr), 0.00),
+        ];
+        let runs: Vec<RunKey> = done.iter().map(|(k, _)| *k).collect();
+        let md = comparisons_markdown(&runs, &done);
+        assert!(
+            md.contains("| 0.94 / 0.95 / – | 0.95 / 0.56 / 0.15 | ✓ | – | – | ocr +0.39 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("by scene | 0.56, 0.49 | 0.95, 0.00 | yes |"),
+            "{md}"
+        );
+        assert_eq!(comparisons_markdown(&runs[..1], &done[..1]), "");
     }
 
     #[test]
