@@ -21,7 +21,8 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::encoder::{default_encoder, Encoder, EncoderConfig};
+use crate::conv::direct::DenseRows;
+use crate::encoder::{default_encoder, Encoder, EncoderConfig, EncoderRows};
 use crate::limits::{at_most, MAX_CHANNELS, MAX_IMAGE_SIDE, MAX_LAYERS, MAX_PARAMETERS, MAX_WIDTH};
 use crate::obs::{CameraView, Method, ObsSpec, ObsTensors};
 use crate::{OutputComponent, PolicyError, Result};
@@ -526,6 +527,49 @@ impl ActorCritic {
         Ok(x)
     }
 
+    /// The network's current weights for inference whose rows do not depend on the batch
+    /// ([`RowsPolicy`]), copied: training afterwards does not change it.
+    ///
+    /// # Errors
+    /// A layer without a bias; candle errors.
+    pub fn rows_policy(&self) -> Result<RowsPolicy> {
+        let dense = |lin: &Linear| -> Result<DenseRows> {
+            let (out, _) = lin.weight().dims2()?;
+            let w: Vec<f32> = lin.weight().flatten_all()?.to_vec1()?;
+            let b: Vec<f32> = lin
+                .bias()
+                .ok_or_else(|| PolicyError::Config("a linear layer has no bias".into()))?
+                .to_vec1()?;
+            Ok(DenseRows::new(&w, &b, out, None)?)
+        };
+        // The three heads as one layer: arm mean, gripper logit, value.
+        let heads = [&self.actor_mean, &self.gripper, &self.critic];
+        let w = Tensor::cat(&heads.map(|l| l.weight().clone()), 0)?;
+        let b = heads
+            .iter()
+            .map(|l| {
+                l.bias()
+                    .cloned()
+                    .ok_or_else(|| PolicyError::Config("a head has no bias".into()))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(RowsPolicy {
+            encoders: self
+                .encoders
+                .iter()
+                .map(Encoder::rows)
+                .collect::<candle_core::Result<_>>()?,
+            proprio: dense(&self.proprio)?,
+            state: self.state.as_ref().map(dense).transpose()?,
+            id_embed: match &self.id_embed {
+                Some(e) => Some(e.embeddings().to_dtype(DType::F32)?.to_vec2()?),
+                None => None,
+            },
+            trunk: self.trunk.iter().map(dense).collect::<Result<_>>()?,
+            heads: dense(&Linear::new(w, Some(Tensor::cat(&b, 0)?)))?,
+        })
+    }
+
     /// The value estimate `[N]`.
     ///
     /// # Errors
@@ -637,6 +681,110 @@ impl ActorCritic {
     }
 }
 
+/// An [`ActorCritic`]'s weights for inference in which each row's result is independent of
+/// the batch it is in, bit for bit: every product on the direct convolution kernel
+/// ([`EncoderRows`], [`DenseRows`]), which sums each output in an order fixed by the layer.
+/// The training forward's `gemm` rounds a row differently in batches of other sizes, which is
+/// enough to change an evaluation episode's length now and then; with this, an evaluation
+/// batches its environments' observations and its episodes still do not depend on how many
+/// environments run them. The same actions as [`ActorCritic::act_deterministic`] up to float
+/// rounding. CPU only (made by [`ActorCritic::rows_policy`]).
+#[derive(Debug)]
+pub struct RowsPolicy {
+    encoders: Vec<EncoderRows>,
+    proprio: DenseRows,
+    state: Option<DenseRows>,
+    id_embed: Option<Vec<Vec<f32>>>,
+    trunk: Vec<DenseRows>,
+    heads: DenseRows,
+}
+
+impl RowsPolicy {
+    /// The deterministic action of each row of `obs`, as
+    /// [`ActorCritic::act_deterministic`].
+    ///
+    /// # Errors
+    /// As [`ActorCritic::act_deterministic`]; observations that are not on the CPU.
+    pub fn act_deterministic(&self, obs: &ObsTensors) -> Result<Vec<Action>> {
+        let n = obs.proprio.dim(0)?;
+        let mut parts: Vec<(Vec<f32>, usize)> = Vec::with_capacity(4);
+        if let Some(images) = &obs.images {
+            let views = self
+                .encoders
+                .par_iter()
+                .enumerate()
+                .map(|(i, enc)| -> Result<(Vec<f32>, usize)> {
+                    let f = enc.forward_view(images, i)?;
+                    let width = f.len() / n.max(1);
+                    Ok((f, width))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            parts.extend(views);
+        }
+        let rows_of = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1()?) };
+        parts.push((
+            self.proprio.forward(&rows_of(&obs.proprio)?, true)?,
+            self.proprio.outputs(),
+        ));
+        if let Some(d) = &self.state {
+            let s = obs.state.as_ref().ok_or_else(|| PolicyError::ObsMismatch {
+                env: 0,
+                what: "the state method needs the privileged state".to_string(),
+            })?;
+            parts.push((d.forward(&rows_of(s)?, true)?, d.outputs()));
+        }
+        if let Some(table) = &self.id_embed {
+            let t = obs
+                .target
+                .as_ref()
+                .ok_or_else(|| PolicyError::ObsMismatch {
+                    env: 0,
+                    what: "OCR and Flat need the target id".to_string(),
+                })?;
+            let ids: Vec<u32> = t.to_vec1()?;
+            let mut e = Vec::new();
+            for id in ids {
+                let row = table
+                    .get(id as usize)
+                    .ok_or_else(|| PolicyError::ObsMismatch {
+                        env: 0,
+                        what: alloc::format!(
+                            "target id {id} past the {} of the embedding",
+                            table.len()
+                        ),
+                    })?;
+                e.extend_from_slice(row);
+            }
+            parts.push((e, table.first().map_or(0, Vec::len)));
+        }
+        // The parts side by side, row by row (as `Tensor::cat` on dim 1).
+        let width: usize = parts.iter().map(|p| p.1).sum();
+        let mut x = Vec::with_capacity(n * width);
+        for r in 0..n {
+            for (p, w) in &parts {
+                x.extend_from_slice(&p[r * w..(r + 1) * w]);
+            }
+        }
+        for d in &self.trunk {
+            x = d.forward(&x, true)?;
+        }
+        let out = self.heads.forward(&x, false)?;
+        let k = self.heads.outputs();
+        let (mut mean, mut logit) = (Vec::with_capacity(n * ARM_DIM), Vec::with_capacity(n));
+        for row in out.chunks_exact(k) {
+            mean.extend_from_slice(&row[..ARM_DIM]);
+            logit.push(row[ARM_DIM]);
+        }
+        check_finite(&mean, ARM_DIM, |axis| OutputComponent::ArmMean { axis })?;
+        check_finite(&logit, 1, |_| OutputComponent::GripperLogit)?;
+        Ok(mean
+            .chunks_exact(ARM_DIM)
+            .zip(&logit)
+            .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
+            .collect())
+    }
+}
+
 /// A stored action `[u_x, u_y, u_z, b]` → the env's action: arm clipped to [-1, 1], gripper
 /// bit 1 → +1 (close), 0 → −1 (open).
 pub fn to_env_action(a: &[f32]) -> Action {
@@ -688,6 +836,61 @@ pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut ChaCha8Rng) -> 
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    /// `n` random observations for `spec`: sparse images (as masked views are), proprio and
+    /// state in [-1, 1], target ids.
+    fn random_obs(spec: &ObsSpec, n: usize, seed: u64) -> crate::obs::ObsBatch {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut b = crate::obs::ObsBatch::zeros(spec, n);
+        for v in &mut b.images {
+            if rng.random::<f32>() < 0.3 {
+                *v = rng.random();
+            }
+        }
+        for v in b.proprio.iter_mut().chain(&mut b.state) {
+            *v = rng.random::<f32>() * 2.0 - 1.0;
+        }
+        for v in &mut b.target {
+            *v = rng.random_range(0..spec.num_objects as u32);
+        }
+        b
+    }
+
+    #[test]
+    fn batched_deterministic_actions_are_each_rows_own_bit_for_bit() {
+        let dev = &Device::Cpu;
+        for method in [Method::Docir, Method::Ocr, Method::Flat, Method::State] {
+            let mut spec = ObsSpec::new(method, 64, 64, 5);
+            spec.state_dim = 29;
+            let net = ActorCritic::new(PolicyConfig::new(spec.clone()), dev, 3).unwrap();
+            let n = 9;
+            let all = random_obs(&spec, n, 1);
+            let fast = net.rows_policy().unwrap();
+            let act = |rows: &[usize]| {
+                let x = all.gather(rows).to_tensors(&spec, dev).unwrap();
+                fast.act_deterministic(&x).unwrap()
+            };
+            let bits = |a: &Action| (a.delta.map(f32::to_bits), a.gripper.to_bits());
+            let alone: Vec<Action> = (0..n).map(|r| act(&[r])[0]).collect();
+            for rows in [
+                alloc::vec![3, 4],
+                (0..n).collect(),
+                alloc::vec![8, 0, 7, 7, 2, 5],
+            ] {
+                for (a, &r) in act(&rows).iter().zip(&rows) {
+                    assert_eq!(bits(a), bits(&alone[r]), "{method:?}, row {r} in {rows:?}");
+                }
+            }
+            // The actions of the per-layer path (gemm), up to rounding.
+            let x = all.to_tensors(&spec, dev).unwrap();
+            for (a, b) in net.act_deterministic(&x).unwrap().iter().zip(&alone) {
+                assert_eq!(a.gripper, b.gripper, "{method:?}");
+                for (u, v) in a.delta.iter().zip(&b.delta) {
+                    assert!((u - v).abs() < 1e-6, "{method:?}: {u} vs {v}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn orthogonal_rows_or_columns_are_orthonormal() {

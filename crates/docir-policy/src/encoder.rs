@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use crate::conv::direct::{conv2d_nhwc, conv_stack_images, conv_stack_nhwc, ActLayout};
+use crate::conv::direct::{conv2d_nhwc, conv_stack_images, conv_stack_nhwc, ActLayout, DenseRows};
 use crate::conv::{out_size, Conv2d, ConvSpec};
 
 /// Which convolution stack an [`Encoder`] uses.
@@ -290,6 +290,41 @@ impl Encoder {
             .collect()
     }
 
+    /// This encoder's current weights for [`EncoderRows`] (copied: training them later
+    /// does not change it). Errors for an encoder whose convolutions have no bias.
+    pub fn rows(&self) -> Result<EncoderRows> {
+        let Some(layers) = self.stack_layers() else {
+            bail!("encoder: the batch-independent forward needs every convolution's bias");
+        };
+        let layers = layers
+            .into_iter()
+            .map(|(w, b, spec)| Ok((w.copy()?, b.copy()?, spec)))
+            .collect::<Result<Vec<_>>>()?;
+        let (c, h, w) = self
+            .cfg
+            .feature_maps()?
+            .last()
+            .copied()
+            .unwrap_or((0, 0, 0));
+        // The last map is channels-last, (h, w, c); fc was trained on (c, h, w).
+        let order: Vec<usize> = (0..h * w * c)
+            .map(|i| {
+                let (hw, ci) = (i / c, i % c);
+                (ci * h + hw / w) * w + hw % w
+            })
+            .collect();
+        let out = self.fc.weight().dim(0)?;
+        let fw: Vec<f32> = self.fc.weight().flatten_all()?.to_vec1()?;
+        let fb: Vec<f32> = match self.fc.bias() {
+            Some(b) => b.to_vec1()?,
+            None => vec![0.0; out],
+        };
+        Ok(EncoderRows {
+            layers,
+            fc: DenseRows::new(&fw, &fb, out, Some(&order))?,
+        })
+    }
+
     /// `fc` + ReLU on the last channels-last map `[N, H, W, C]`: `fc` (and every checkpoint)
     /// reads it in (c, h, w) order.
     fn head(&self, x: &Tensor) -> Result<Tensor> {
@@ -350,6 +385,36 @@ impl Module for Encoder {
             x = conv.forward(&x)?;
         }
         self.fc.forward(&x.reshape((n, ()))?)?.relu()
+    }
+}
+
+/// An [`Encoder`]'s weights for inference whose rows do not depend on the batch: the
+/// convolutions' direct kernel and `fc` as a [`DenseRows`] reading the last map
+/// channels-last, so an image's features are the same bit for bit in a batch of any size
+/// (as [`Encoder::forward_view`]'s up to rounding). CPU only.
+#[derive(Debug)]
+pub struct EncoderRows {
+    layers: Vec<(Tensor, Tensor, ConvSpec)>,
+    fc: DenseRows,
+}
+
+impl EncoderRows {
+    /// The features `[N·groups × out_dim]` (flat, row-major) of view `view` of `u8 [N,
+    /// views, groups, C, H, W]` images.
+    ///
+    /// # Errors
+    /// Images of another shape than the encoder's, and candle errors.
+    pub fn forward_view(&self, images: &Tensor, view: usize) -> Result<Vec<f32>> {
+        let layers: Vec<(&Tensor, &Tensor, ConvSpec)> =
+            self.layers.iter().map(|(w, b, s)| (w, b, *s)).collect();
+        let x = conv_stack_images(images, view, &layers)?;
+        let x: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        self.fc.forward(&x, true)
+    }
+
+    /// Features per image.
+    pub fn out_dim(&self) -> usize {
+        self.fc.outputs()
     }
 }
 

@@ -19,10 +19,12 @@
 //! episode range only, not on how many environments run it nor on the thread count:
 //!
 //! * episode `i` resets with its own seed, whichever env runs it and whenever;
-//! * every observation goes through the network alone (a batch of one, rows in parallel
-//!   over rayon): a batched forward's float results depend on the batch's size and a row's
-//!   position in it (gemm tiling and the convolution kernel's blocking), by an ulp here and
-//!   there, which is enough to change an episode's length now and then;
+//! * the envs' observations go through the network as one batch whose rows do not depend
+//!   on each other ([`crate::actor_critic::RowsPolicy`]: every product on the direct
+//!   convolution kernel, which sums each output in an order fixed by the layer). The
+//!   training forward's `gemm` rounds a row differently in batches of other sizes, by an ulp
+//!   here and there, which is enough to change an episode's length now and then. Sampled
+//!   actions, and any device but the CPU, forward each observation alone;
 //! * per-episode outcomes are kept by episode index and summed in that order.
 //!
 //! So success counts, episode lengths and returns are bit-identical for any `--envs N`
@@ -37,7 +39,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::actor_critic::{to_env_action, ActorCritic};
+use crate::actor_critic::{to_env_action, ActorCritic, RowsPolicy};
 use crate::obs::{ObsBatch, ObsEncoder};
 use crate::{PolicyError, Result};
 
@@ -312,20 +314,26 @@ fn episode_rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15)
 }
 
-/// The action of each observation, each forwarded alone so that it does not depend on what
-/// else is in the batch; rows in parallel, each sampled (if at all) from its own episode's
-/// generator.
+/// The action of each row of `batch`, independent of what else is in it: deterministic
+/// actions on the CPU in one batched forward whose rows do not depend on each other
+/// (`rows`, a [`RowsPolicy`] of `agent`); otherwise each row forwarded alone, rows in
+/// parallel, each sampled (if at all) from its own episode's generator.
 fn act_each(
     agent: &ActorCritic,
-    rows: &[ObsBatch],
+    rows: Option<&RowsPolicy>,
+    batch: &ObsBatch,
     rngs: &mut [&mut ChaCha8Rng],
     mode: ActionMode,
 ) -> Result<Vec<Action>> {
     let spec = &agent.config().obs;
-    rows.par_iter()
+    if let (ActionMode::Deterministic, Some(rows)) = (mode, rows) {
+        return rows.act_deterministic(&batch.to_tensors(spec, agent.device())?);
+    }
+    (0..batch.n)
+        .into_par_iter()
         .zip(rngs.par_iter_mut())
-        .map(|(b, rng)| {
-            let x = b.to_tensors(spec, agent.device())?;
+        .map(|(row, rng)| {
+            let x = batch.gather(&[row]).to_tensors(spec, agent.device())?;
             let a = match mode {
                 ActionMode::Deterministic => agent.act_deterministic(&x)?.pop(),
                 ActionMode::Sampled => {
@@ -390,6 +398,10 @@ pub fn evaluate_episodes_with<E: Env + Send>(
     let seed_of = |k: usize| seeds.seed(first_index + k as u64);
     let spec = agent.config().obs.clone();
     let mut encoder = ObsEncoder::new(spec.clone())?;
+    // The weights packed once for the whole evaluation (they do not change during it).
+    let fast = (mode == ActionMode::Deterministic && agent.device().is_cpu())
+        .then(|| agent.rows_policy())
+        .transpose()?;
     let mut outcomes: Vec<Option<EpisodeOutcome>> = alloc::vec![None; episodes];
     let mut next = 0usize;
     let mut slots: Vec<Option<Slot>> = Vec::with_capacity(envs.len());
@@ -405,19 +417,17 @@ pub fn evaluate_episodes_with<E: Env + Send>(
     let mut done = 0usize;
     while done < episodes {
         let active: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].is_some()).collect();
-        let mut rows = Vec::with_capacity(active.len());
-        for &i in &active {
+        let mut batch = ObsBatch::zeros(&spec, active.len());
+        for (row, &i) in active.iter().enumerate() {
             if let Some(s) = &slots[i] {
-                let mut b = ObsBatch::zeros(&spec, 1);
-                encoder.write(i, &s.obs, &mut b, 0)?;
-                rows.push(b);
+                encoder.write(i, &s.obs, &mut batch, row)?;
             }
         }
         let mut rngs: Vec<&mut ChaCha8Rng> = slots
             .iter_mut()
             .filter_map(|s| s.as_mut().map(|s| &mut s.rng))
             .collect();
-        let actions = act_each(agent, &rows, &mut rngs, mode)?;
+        let actions = act_each(agent, fast.as_ref(), &batch, &mut rngs, mode)?;
         let mut act_of = alloc::vec![None; envs.len()];
         for (&i, a) in active.iter().zip(actions) {
             act_of[i] = Some(a);

@@ -1151,6 +1151,118 @@ pub fn set_force_portable(on: bool) {
     FORCE_PORTABLE.with(|f| f.set(on));
 }
 
+/// A dense layer `relu?(x · wᵀ + b)` on the direct kernel with its weight packed once (a 1×1
+/// convolution over the rows). Each output is summed over the inputs in an order fixed by
+/// the layer alone, so a row's result does not depend on the batch it is in, bit for bit,
+/// and is the same on AVX-512 and AVX2 CPUs; `gemm` rounds a row differently in batches of
+/// other sizes. Outputs are padded to the kernel's 16 lanes inside, with zero weights.
+#[derive(Clone, Debug)]
+pub struct DenseRows {
+    /// `[k × o]`, `o` padded to 16.
+    w: Vec<f32>,
+    bias: Vec<f32>,
+    steps: Vec<usize>,
+    o: usize,
+    out: usize,
+    fast: Option<Simd>,
+}
+
+impl DenseRows {
+    /// The layer with weight `w` `[out × k]` (row-major) and `bias` `[out]`; input `i`
+    /// multiplies column `order[i]` of `w` (`None`: column `i`), so a layer can read its
+    /// input in another order than it was trained with (a channels-last feature map for an
+    /// `fc` trained on (c, h, w)). Errors name a length that does not fit.
+    pub fn new(w: &[f32], bias: &[f32], out: usize, order: Option<&[usize]>) -> Result<Self> {
+        let k = w.len().checked_div(out).unwrap_or(0);
+        if out == 0 || k == 0 || w.len() != out * k || bias.len() != out {
+            bail!(
+                "dense layer: weight of {} floats and bias of {} for {out} outputs",
+                w.len(),
+                bias.len()
+            );
+        }
+        if let Some(order) = order {
+            let mut seen = vec![false; k];
+            for &j in order {
+                if j >= k || core::mem::replace(&mut seen[j], true) {
+                    bail!("dense layer: the input order is not a permutation of 0..{k}");
+                }
+            }
+            if order.len() != k {
+                bail!(
+                    "dense layer: an input order of {} for {k} inputs",
+                    order.len()
+                );
+            }
+        }
+        let o = out.next_multiple_of(LANES);
+        let mut wp = vec![0f32; k * o];
+        for (i, row) in wp.chunks_exact_mut(o).enumerate() {
+            let col = order.map_or(i, |ord| ord[i]);
+            for (oc, d) in row.iter_mut().take(out).enumerate() {
+                *d = w[oc * k + col];
+            }
+        }
+        let mut b = vec![0f32; o];
+        b[..out].copy_from_slice(bias);
+        Ok(Self {
+            w: wp,
+            bias: b,
+            steps: (0..k).collect(),
+            o,
+            out,
+            fast: Simd::detect().filter(|_| !FORCE_PORTABLE.with(|f| f.get())),
+        })
+    }
+
+    /// Inputs per row.
+    pub fn inputs(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Outputs per row.
+    pub fn outputs(&self) -> usize {
+        self.out
+    }
+
+    /// `[n × out]` for the rows of `x` (`n × k` floats). Errors when `x` is not whole rows.
+    pub fn forward(&self, x: &[f32], relu: bool) -> Result<Vec<f32>> {
+        let k = self.steps.len();
+        if x.is_empty() || !x.len().is_multiple_of(k) {
+            bail!("dense layer: {} floats are not rows of {k}", x.len());
+        }
+        let n = x.len() / k;
+        let o = self.o;
+        let mut y = vec![0f32; n * o];
+        let rows_a: Vec<usize> = (0..n).map(|i| i * k).collect();
+        let rows_out: Vec<usize> = (0..n).map(|i| i * o).collect();
+        let epi = Epilogue {
+            bias: Some(&self.bias),
+            relu,
+            accumulate: false,
+        };
+        tiles(
+            x,
+            &rows_a,
+            &self.steps,
+            &self.w,
+            o,
+            o / LANES,
+            OutBuf::init(&mut y),
+            &rows_out,
+            epi,
+            self.fast,
+        );
+        if o != self.out {
+            y = y
+                .chunks_exact(o)
+                .flat_map(|r| r[..self.out].iter().copied())
+                .collect();
+        }
+        Ok(y)
+    }
+}
+
 /// `relu?(conv2d(x, w) + b)` with a channels-last `[N, OH, OW, O]` result, for `x` in
 /// `layout` (`[N, C, H, W]` or `[N, H, W, C]`), `w` `[O, C, KH, KW]` and `b` `[O]`.
 ///
@@ -1616,6 +1728,56 @@ mod tests {
     use proptest::prelude::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn a_dense_layer_is_its_sums_in_any_input_order_and_refuses_bad_extents() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (n, k, out) = (7, 37, 21);
+        let (w, b, x) = (
+            rand_vec(out * k, &mut rng),
+            rand_vec(out, &mut rng),
+            rand_vec(n * k, &mut rng),
+        );
+        // The inputs reversed: input i multiplies column k - 1 - i.
+        let order: Vec<usize> = (0..k).rev().collect();
+        let xr: Vec<f32> = x
+            .chunks_exact(k)
+            .flat_map(|r| r.iter().rev().copied())
+            .collect();
+        for (d, input) in [
+            (DenseRows::new(&w, &b, out, None).unwrap(), &x),
+            (DenseRows::new(&w, &b, out, Some(&order)).unwrap(), &xr),
+        ] {
+            assert_eq!((d.inputs(), d.outputs()), (k, out));
+            for relu in [false, true] {
+                let y = d.forward(input, relu).unwrap();
+                assert_eq!(y.len(), n * out);
+                for r in 0..n {
+                    for o in 0..out {
+                        let mut e = f64::from(b[o]);
+                        for i in 0..k {
+                            e += f64::from(w[o * k + i]) * f64::from(x[r * k + i]);
+                        }
+                        let want = if relu { e.max(0.0) } else { e };
+                        let got = f64::from(y[r * out + o]);
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "row {r} out {o}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+        assert!(DenseRows::new(&w, &b, out, Some(&order[1..])).is_err());
+        let mut dup = order.clone();
+        dup[0] = dup[1];
+        assert!(DenseRows::new(&w, &b, out, Some(&dup)).is_err());
+        assert!(DenseRows::new(&w[1..], &b, out, None).is_err());
+        assert!(DenseRows::new(&w, &b[1..], out, None).is_err());
+        let d = DenseRows::new(&w, &b, out, None).unwrap();
+        assert!(d.forward(&x[1..], false).is_err());
+        assert!(d.forward(&[], false).is_err());
+    }
 
     fn rand_vec(n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
