@@ -13,9 +13,10 @@
 //! `--checkpoint` is a checkpoint directory, or a run's `OUT/best` / `OUT/latest` (the
 //! pointer is followed). Episodes come from the *test* seeds by default, disjoint from the
 //! *selection* seeds training picked `best` on (`docir_policy::eval`); the set used is
-//! printed. Results do not depend on `--envs` (every episode has its own seed and every
-//! observation is forwarded alone). The last line printed is a JSON object with the
-//! success rate.
+//! printed. Results do not depend on `--envs` (every episode has its own seed, and the
+//! envs' observations are forwarded as one batch whose rows do not depend on each other:
+//! `ActorCritic::rows_policy`). The last line printed is a JSON object with the success
+//! rate.
 
 use std::path::PathBuf;
 
