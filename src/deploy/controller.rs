@@ -1,6 +1,7 @@
 //! The policy side of a step: observation encoder, deterministic actor, stage timings.
 
 use super::error::DeployError;
+use docir_policy::actor_critic::RowsPolicy;
 use docir_policy::ActorCritic;
 use docir_policy::ObsEncoder;
 use docir_policy::PolicyError;
@@ -13,6 +14,10 @@ use std::time::Instant;
 #[derive(Debug)]
 pub struct Controller {
     policy: ActorCritic,
+    /// On the CPU, the policy's weights packed once for the batch-independent forward
+    /// that evaluation runs: the same action for the same observation as `evaluate`, and no
+    /// weight repacked per step (what `gemm` does at batch 1).
+    fast: Option<RowsPolicy>,
     encoder: ObsEncoder,
     prev_action: [f32; 4],
 }
@@ -33,8 +38,14 @@ impl Controller {
     /// An invalid observation spec.
     pub fn new(policy: ActorCritic) -> Result<Self, PolicyError> {
         let encoder = ObsEncoder::new(policy.config().obs.clone())?;
+        let fast = policy
+            .device()
+            .is_cpu()
+            .then(|| policy.rows_policy())
+            .transpose()?;
         Ok(Self {
             policy,
+            fast,
             encoder,
             prev_action: [0.0; 4],
         })
@@ -133,9 +144,11 @@ impl Controller {
         timing.mask_ms = ms(t);
         let t = Instant::now();
         let tensors = batch.to_tensors(self.encoder.spec(), self.policy.device())?;
-        let action = self
-            .policy
-            .act_deterministic(&tensors)?
+        let actions = match &self.fast {
+            Some(fast) => fast.act_deterministic(&tensors)?,
+            None => self.policy.act_deterministic(&tensors)?,
+        };
+        let action = actions
             .into_iter()
             .next()
             .ok_or_else(|| DeployError::Scene("policy returned no action".into()))?;
