@@ -504,21 +504,10 @@ impl ActorCritic {
         }
         parts.push(self.proprio.forward(&obs.proprio)?.relu()?);
         if let Some(lin) = &self.state {
-            let s = obs.state.as_ref().ok_or_else(|| PolicyError::ObsMismatch {
-                env: 0,
-                what: "the state method needs the privileged state".to_string(),
-            })?;
-            parts.push(lin.forward(s)?.relu()?);
+            parts.push(lin.forward(state_of(obs)?)?.relu()?);
         }
         if let Some(emb) = &self.id_embed {
-            let t = obs
-                .target
-                .as_ref()
-                .ok_or_else(|| PolicyError::ObsMismatch {
-                    env: 0,
-                    what: "OCR and Flat need the target id".to_string(),
-                })?;
-            parts.push(emb.forward(t)?);
+            parts.push(emb.forward(target_of(obs)?)?);
         }
         let mut x = Tensor::cat(&parts, 1)?;
         for lin in &self.trunk {
@@ -666,19 +655,41 @@ impl ActorCritic {
         let (mean, logit, _) = self.heads(obs)?;
         let mean: Vec<f32> = mean.flatten_all()?.to_vec1()?;
         let logit: Vec<f32> = logit.to_vec1()?;
-        check_finite(&mean, ARM_DIM, |axis| OutputComponent::ArmMean { axis })?;
-        check_finite(&logit, 1, |_| OutputComponent::GripperLogit)?;
-        Ok(mean
-            .chunks_exact(ARM_DIM)
-            .zip(&logit)
-            .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
-            .collect())
+        deterministic_actions(&mean, &logit)
     }
 
     /// The log-std parameter `[1, 3]` (for logging).
     pub fn log_std(&self) -> &Tensor {
         &self.log_std
     }
+}
+
+/// The deterministic action per row from the arm means `[N × 3]` and gripper logits `[N]`:
+/// the clipped mean and the more likely gripper state; an error for any non-finite output.
+fn deterministic_actions(mean: &[f32], logit: &[f32]) -> Result<Vec<Action>> {
+    check_finite(mean, ARM_DIM, |axis| OutputComponent::ArmMean { axis })?;
+    check_finite(logit, 1, |_| OutputComponent::GripperLogit)?;
+    Ok(mean
+        .chunks_exact(ARM_DIM)
+        .zip(logit)
+        .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
+        .collect())
+}
+
+/// The privileged state of `obs` (the state method's input).
+fn state_of(obs: &ObsTensors) -> Result<&Tensor> {
+    obs.state.as_ref().ok_or_else(|| PolicyError::ObsMismatch {
+        env: 0,
+        what: "the state method needs the privileged state".to_string(),
+    })
+}
+
+/// The target ids of `obs` (OCR's and Flat's input).
+fn target_of(obs: &ObsTensors) -> Result<&Tensor> {
+    obs.target.as_ref().ok_or_else(|| PolicyError::ObsMismatch {
+        env: 0,
+        what: "OCR and Flat need the target id".to_string(),
+    })
 }
 
 /// An [`ActorCritic`]'s weights for inference in which each row's result is independent of
@@ -727,21 +738,10 @@ impl RowsPolicy {
             self.proprio.outputs(),
         ));
         if let Some(d) = &self.state {
-            let s = obs.state.as_ref().ok_or_else(|| PolicyError::ObsMismatch {
-                env: 0,
-                what: "the state method needs the privileged state".to_string(),
-            })?;
-            parts.push((d.forward(&rows_of(s)?, true)?, d.outputs()));
+            parts.push((d.forward(&rows_of(state_of(obs)?)?, true)?, d.outputs()));
         }
         if let Some(table) = &self.id_embed {
-            let t = obs
-                .target
-                .as_ref()
-                .ok_or_else(|| PolicyError::ObsMismatch {
-                    env: 0,
-                    what: "OCR and Flat need the target id".to_string(),
-                })?;
-            let ids: Vec<u32> = t.to_vec1()?;
+            let ids: Vec<u32> = target_of(obs)?.to_vec1()?;
             let mut e = Vec::new();
             for id in ids {
                 let row = table
@@ -775,13 +775,7 @@ impl RowsPolicy {
             mean.extend_from_slice(&row[..ARM_DIM]);
             logit.push(row[ARM_DIM]);
         }
-        check_finite(&mean, ARM_DIM, |axis| OutputComponent::ArmMean { axis })?;
-        check_finite(&logit, 1, |_| OutputComponent::GripperLogit)?;
-        Ok(mean
-            .chunks_exact(ARM_DIM)
-            .zip(&logit)
-            .map(|(m, &l)| to_env_action(&[m[0], m[1], m[2], if l > 0.0 { 1.0 } else { 0.0 }]))
-            .collect())
+        deterministic_actions(&mean, &logit)
     }
 }
 
