@@ -520,8 +520,13 @@ impl ActorCritic {
     /// ([`RowsPolicy`]), copied: training afterwards does not change it.
     ///
     /// # Errors
-    /// A layer without a bias; candle errors.
+    /// A network on another device than the CPU, a layer without a bias; candle errors.
     pub fn rows_policy(&self) -> Result<RowsPolicy> {
+        if !self.device.is_cpu() {
+            return Err(PolicyError::Config(
+                "the batch-independent forward runs on the CPU only".into(),
+            ));
+        }
         let dense = |lin: &Linear| -> Result<DenseRows> {
             let (out, _) = lin.weight().dims2()?;
             let w: Vec<f32> = lin.weight().flatten_all()?.to_vec1()?;
