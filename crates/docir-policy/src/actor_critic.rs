@@ -527,26 +527,24 @@ impl ActorCritic {
                 "the batch-independent forward runs on the CPU only".into(),
             ));
         }
-        let dense = |lin: &Linear| -> Result<DenseRows> {
-            let (out, _) = lin.weight().dims2()?;
-            let w: Vec<f32> = lin.weight().flatten_all()?.to_vec1()?;
-            let b: Vec<f32> = lin
+        // A layer's weight `[out × in]` and bias as host vectors.
+        let host = |lin: &Linear| -> Result<(Vec<f32>, Vec<f32>)> {
+            let b = lin
                 .bias()
-                .ok_or_else(|| PolicyError::Config("a linear layer has no bias".into()))?
-                .to_vec1()?;
-            Ok(DenseRows::new(&w, &b, out, None)?)
+                .ok_or_else(|| PolicyError::Config("a linear layer has no bias".into()))?;
+            Ok((lin.weight().flatten_all()?.to_vec1()?, b.to_vec1()?))
+        };
+        let dense = |lin: &Linear| -> Result<DenseRows> {
+            let (w, b) = host(lin)?;
+            Ok(DenseRows::new(&w, &b, b.len(), None)?)
         };
         // The three heads as one layer: arm mean, gripper logit, value.
-        let heads = [&self.actor_mean, &self.gripper, &self.critic];
-        let w = Tensor::cat(&heads.map(|l| l.weight().clone()), 0)?;
-        let b = heads
-            .iter()
-            .map(|l| {
-                l.bias()
-                    .cloned()
-                    .ok_or_else(|| PolicyError::Config("a head has no bias".into()))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let (mut hw, mut hb) = (Vec::new(), Vec::new());
+        for lin in [&self.actor_mean, &self.gripper, &self.critic] {
+            let (w, b) = host(lin)?;
+            hw.extend(w);
+            hb.extend(b);
+        }
         Ok(RowsPolicy {
             encoders: self
                 .encoders
@@ -560,7 +558,7 @@ impl ActorCritic {
                 None => None,
             },
             trunk: self.trunk.iter().map(dense).collect::<Result<_>>()?,
-            heads: dense(&Linear::new(w, Some(Tensor::cat(&b, 0)?)))?,
+            heads: DenseRows::new(&hw, &hb, hb.len(), None)?,
         })
     }
 
@@ -725,14 +723,13 @@ impl RowsPolicy {
         let n = obs.proprio.dim(0)?;
         let mut parts: Vec<(Vec<f32>, usize)> = Vec::with_capacity(4);
         if let Some(images) = &obs.images {
+            let groups = images.dims().get(2).copied().unwrap_or(0);
             let views = self
                 .encoders
                 .par_iter()
                 .enumerate()
                 .map(|(i, enc)| -> Result<(Vec<f32>, usize)> {
-                    let f = enc.forward_view(images, i)?;
-                    let width = f.len() / n.max(1);
-                    Ok((f, width))
+                    Ok((enc.forward_view(images, i)?, groups * enc.out_dim()))
                 })
                 .collect::<Result<Vec<_>>>()?;
             parts.extend(views);
@@ -761,6 +758,12 @@ impl RowsPolicy {
                 e.extend_from_slice(row);
             }
             parts.push((e, table.first().map_or(0, Vec::len)));
+        }
+        if let Some((p, w)) = parts.iter().find(|(p, w)| p.len() != n * w) {
+            return Err(PolicyError::ObsMismatch {
+                env: 0,
+                what: alloc::format!("{} features for {n} rows of {w}", p.len()),
+            });
         }
         // The parts side by side, row by row (as `Tensor::cat` on dim 1).
         let width: usize = parts.iter().map(|p| p.1).sum();
