@@ -632,7 +632,10 @@ impl GridSpec {
     /// Every job in the order a local pool starts them when it can: DOCIR's Pick runs, the
     /// banks and DOCIR's Place runs first (the table's main rows fill in), then the other
     /// methods' seed by seed, so that every baseline cell has a first seed before any has a
-    /// second.
+    /// second. Within a seed and stage the cheaper method goes first (Flat before OCR): a
+    /// Flat run encodes one image per view where OCR encodes one per object, so on the
+    /// project's machine Flat's Place runs took ~10 minutes and OCR's ~100, and ten cells
+    /// fill in before the next hour-long one starts.
     pub fn jobs_by_priority(&self) -> Vec<Job> {
         let docir = |j: &Job| match j {
             Job::Train(k) => k.method == Method::Docir,
@@ -640,10 +643,14 @@ impl GridSpec {
         };
         let all = self.jobs();
         let (first, mut rest): (Vec<Job>, Vec<Job>) = all.into_iter().partition(docir);
-        // Stable: within a seed, the stage order (Pick before Place) and the spec's order stay.
+        // Stable: within a seed, stage and cost, the spec's order stays.
         rest.sort_by_key(|j| match j {
-            Job::Train(k) => k.seed,
-            Job::Bank(_) => 0,
+            Job::Train(k) => (
+                k.seed,
+                k.task == TaskKind::Place,
+                method_cost_rank(k.method),
+            ),
+            Job::Bank(_) => (0, false, 0),
         });
         first.into_iter().chain(rest).collect()
     }
@@ -1570,6 +1577,17 @@ fn shell_quote(s: &str) -> String {
     }
 }
 
+/// A method's training cost, cheapest first: the images its encoder runs per sample (Flat one
+/// per view; DOCIR and the ablations a few groups; OCR one per object).
+fn method_cost_rank(m: Method) -> u8 {
+    match m {
+        Method::State => 0,
+        Method::Flat => 1,
+        Method::Docir | Method::AblationA | Method::AblationB | Method::AblationC => 2,
+        Method::Ocr => 3,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1634,7 +1652,9 @@ time = "01:00:00"
 
     #[test]
     fn baselines_get_a_first_seed_everywhere_before_a_second() {
-        let s = smoke();
+        let mut s = smoke();
+        // OCR listed before Flat, as in the table's spec.
+        s.methods = vec!["docir".into(), "ocr".into(), "flat".into()];
         let order: Vec<RunKey> = s
             .jobs_by_priority()
             .into_iter()
@@ -1653,6 +1673,27 @@ time = "01:00:00"
             .position(|k| k.task == TaskKind::Place)
             .unwrap();
         assert!(pick < place && place < first_s2);
+        // Within a seed and stage, Flat's runs come before OCR's.
+        let last_flat_pick = order
+            .iter()
+            .rposition(|k| {
+                k.seed == order[0].seed && k.task == TaskKind::Pick && k.method == Method::Flat
+            })
+            .unwrap();
+        let first_ocr_place = order
+            .iter()
+            .position(|k| k.task == TaskKind::Place && k.method == Method::Ocr)
+            .unwrap();
+        let first_flat_place = order
+            .iter()
+            .position(|k| k.task == TaskKind::Place && k.method == Method::Flat)
+            .unwrap();
+        let first_ocr_pick = order
+            .iter()
+            .position(|k| k.task == TaskKind::Pick && k.method == Method::Ocr)
+            .unwrap();
+        assert!(last_flat_pick < first_ocr_pick);
+        assert!(first_flat_place < first_ocr_place);
         // DOCIR's jobs all come before any baseline's.
         let jobs = s.jobs_by_priority();
         let last_docir = jobs

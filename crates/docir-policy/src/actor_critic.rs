@@ -559,6 +559,7 @@ impl ActorCritic {
             },
             trunk: self.trunk.iter().map(dense).collect::<Result<_>>()?,
             heads: DenseRows::new(&hw, &hb, hb.len(), None)?,
+            log_std: self.log_std.flatten_all()?.to_vec1()?,
         })
     }
 
@@ -711,6 +712,19 @@ pub struct RowsPolicy {
     id_embed: Option<Vec<Vec<f32>>>,
     trunk: Vec<DenseRows>,
     heads: DenseRows,
+    log_std: Vec<f32>,
+}
+
+/// What [`RowsPolicy::action_and_value`] returns, host vectors of one row per sample (as
+/// [`ActionAndValue`] without the entropy, which a rollout does not use).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampledRows {
+    /// `[N × 4]`: unclipped arm sample and gripper bit.
+    pub action: Vec<f32>,
+    /// `[N]` log-probability of `action`.
+    pub logprob: Vec<f32>,
+    /// `[N]` value estimate.
+    pub value: Vec<f32>,
 }
 
 impl RowsPolicy {
@@ -720,6 +734,83 @@ impl RowsPolicy {
     /// # Errors
     /// As [`ActorCritic::act_deterministic`]; observations that are not on the CPU.
     pub fn act_deterministic(&self, obs: &ObsTensors) -> Result<Vec<Action>> {
+        let (mean, logit, _) = self.heads(obs)?;
+        deterministic_actions(&mean, &logit)
+    }
+
+    /// The value estimate of each row, as [`ActorCritic::value`].
+    ///
+    /// # Errors
+    /// As [`RowsPolicy::act_deterministic`].
+    pub fn value(&self, obs: &ObsTensors) -> Result<Vec<f32>> {
+        Ok(self.heads(obs)?.2)
+    }
+
+    /// Samples an action per row and scores it, as [`ActorCritic::action_and_value`] with
+    /// an rng: the same draws from `rng` in the same order (arm noise row by row, then one
+    /// uniform per gripper bit), so a rollout takes the same random stream either way and
+    /// the results differ only by the float rounding of the forward.
+    ///
+    /// # Errors
+    /// [`PolicyError::NonFiniteOutput`] for a non-finite arm sample or gripper logit; as
+    /// [`RowsPolicy::act_deterministic`].
+    pub fn action_and_value(&self, obs: &ObsTensors, rng: &mut ChaCha8Rng) -> Result<SampledRows> {
+        let (mean, logit, value) = self.heads(obs)?;
+        let n = logit.len();
+        let std: Vec<f32> = self.log_std.iter().map(|l| l.exp()).collect();
+        let noise: Vec<f32> = (0..n * ARM_DIM)
+            .map(|_| rng.sample(StandardNormal))
+            .collect();
+        let arm: Vec<f32> = noise
+            .iter()
+            .zip(&mean)
+            .enumerate()
+            .map(|(i, (z, m))| m + z * std[i % ARM_DIM])
+            .collect();
+        check_finite(&arm, ARM_DIM, |axis| OutputComponent::ArmSample { axis })?;
+        check_finite(&logit, 1, |_| OutputComponent::GripperLogit)?;
+        let bits: Vec<f32> = logit
+            .iter()
+            .map(|&l| {
+                let p = 1.0 / (1.0 + (-l).exp());
+                if rng.random::<f32>() < p {
+                    1.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        // The same terms as `ActorCritic::action_and_value`, in f32.
+        let half_ln_2pi = (0.5 * (2.0 * core::f64::consts::PI).ln()) as f32;
+        let mut action = Vec::with_capacity(n * (ARM_DIM + 1));
+        let mut logprob = Vec::with_capacity(n);
+        for r in 0..n {
+            let row = r * ARM_DIM..(r + 1) * ARM_DIM;
+            let mut lp_arm = 0.0f32;
+            for (((x, m), s), ls) in arm[row.clone()]
+                .iter()
+                .zip(&mean[row])
+                .zip(&std)
+                .zip(&self.log_std)
+            {
+                let z = (x - m) / s;
+                lp_arm += z * z * -0.5 - ls - half_ln_2pi;
+            }
+            let l = logit[r];
+            let softplus = l.max(0.0) + ((-l.abs()).exp() + 1.0).ln();
+            logprob.push(lp_arm + (bits[r] * l - softplus));
+            action.extend_from_slice(&arm[r * ARM_DIM..(r + 1) * ARM_DIM]);
+            action.push(bits[r]);
+        }
+        Ok(SampledRows {
+            action,
+            logprob,
+            value,
+        })
+    }
+
+    /// Arm means `[N × 3]`, gripper logits `[N]` and values `[N]`, as [`ActorCritic::heads`].
+    fn heads(&self, obs: &ObsTensors) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
         let n = obs.proprio.dim(0)?;
         let mut parts: Vec<(Vec<f32>, usize)> = Vec::with_capacity(4);
         if let Some(images) = &obs.images {
@@ -779,11 +870,13 @@ impl RowsPolicy {
         let out = self.heads.forward(&x, false)?;
         let k = self.heads.outputs();
         let (mut mean, mut logit) = (Vec::with_capacity(n * ARM_DIM), Vec::with_capacity(n));
+        let mut value = Vec::with_capacity(n);
         for row in out.chunks_exact(k) {
             mean.extend_from_slice(&row[..ARM_DIM]);
             logit.push(row[ARM_DIM]);
+            value.push(row[ARM_DIM + 1]);
         }
-        deterministic_actions(&mean, &logit)
+        Ok((mean, logit, value))
     }
 }
 
@@ -891,6 +984,51 @@ mod tests {
                     assert!((u - v).abs() < 1e-6, "{method:?}: {u} vs {v}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn sampled_rows_draw_and_score_as_the_network() {
+        let dev = &Device::Cpu;
+        for method in [Method::Docir, Method::Ocr, Method::Flat, Method::State] {
+            let mut spec = ObsSpec::new(method, 64, 64, 5);
+            spec.state_dim = 29;
+            let mut cfg = PolicyConfig::new(spec.clone());
+            // A log-std away from the initial one, so a missing term shows.
+            cfg.log_std_init = 0.3;
+            let net = ActorCritic::new(cfg, dev, 5).unwrap();
+            let x = random_obs(&spec, 7, 2).to_tensors(&spec, dev).unwrap();
+            let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+            let want = net.action_and_value(&x, None, Some(&mut r1)).unwrap();
+            let got = net
+                .rows_policy()
+                .unwrap()
+                .action_and_value(&x, &mut r2)
+                .unwrap();
+            // The same random stream consumed: the next draws agree.
+            assert_eq!(r1.random::<u64>(), r2.random::<u64>(), "{method:?}");
+            let close = |a: &[f32], b: &[f32], what: &str| {
+                assert_eq!(a.len(), b.len(), "{method:?} {what}");
+                for (u, v) in a.iter().zip(b) {
+                    assert!((u - v).abs() < 1e-5, "{method:?} {what}: {u} vs {v}");
+                }
+            };
+            let action: Vec<f32> = want.action.flatten_all().unwrap().to_vec1().unwrap();
+            close(&got.action, &action, "action");
+            close(
+                &got.logprob,
+                &want.logprob.to_vec1::<f32>().unwrap(),
+                "logprob",
+            );
+            close(&got.value, &want.value.to_vec1::<f32>().unwrap(), "value");
+            // Re-scoring the sampled actions gives the same log-probabilities.
+            let a = Tensor::from_vec(got.action.clone(), (7, ARM_DIM + 1), dev).unwrap();
+            let again = net.action_and_value(&x, Some(&a), None).unwrap();
+            close(
+                &got.logprob,
+                &again.logprob.to_vec1::<f32>().unwrap(),
+                "re-scored",
+            );
         }
     }
 

@@ -518,6 +518,16 @@ impl Ppo {
         let p_dim = spec.proprio_dim;
         let s_dim = self.next_obs.state.len() / n;
         let (mut t_policy, mut t_env, mut t_obs) = (0.0, 0.0, 0.0);
+        // On the CPU the rollout's forwards run on the weights packed once per iteration
+        // (`RowsPolicy`): the same draws from the rng, the outputs up to float rounding,
+        // without `gemm` repacking each weight at every step's 32 rows.
+        let t0 = Instant::now();
+        let packed = if device.is_cpu() {
+            Some(self.agent.rows_policy()?)
+        } else {
+            None
+        };
+        t_policy += t0.elapsed().as_secs_f64();
         for step in 0..cfg.num_steps {
             self.global_step += n as u64;
             let rows = step * n..(step + 1) * n;
@@ -534,10 +544,17 @@ impl Ppo {
 
             let t0 = Instant::now();
             let x = self.next_obs.to_tensors(&spec, &device)?;
-            let out = self.agent.action_and_value(&x, None, Some(&mut self.rng))?;
-            let action: Vec<f32> = out.action.flatten_all()?.to_vec1()?;
-            let logprob: Vec<f32> = out.logprob.to_vec1()?;
-            let value: Vec<f32> = out.value.to_vec1()?;
+            let (action, logprob, value) = match &packed {
+                Some(p) => {
+                    let out = p.action_and_value(&x, &mut self.rng)?;
+                    (out.action, out.logprob, out.value)
+                }
+                None => {
+                    let out = self.agent.action_and_value(&x, None, Some(&mut self.rng))?;
+                    let action: Vec<f32> = out.action.flatten_all()?.to_vec1()?;
+                    (action, out.logprob.to_vec1()?, out.value.to_vec1()?)
+                }
+            };
             t_policy += t0.elapsed().as_secs_f64();
             st.values[rows.clone()].copy_from_slice(&value);
             st.logprobs[rows.clone()].copy_from_slice(&logprob);
@@ -576,10 +593,11 @@ impl Ppo {
                     })?;
                     self.encoder.write(e, obs, &mut fin, row)?;
                 }
-                let v: Vec<f32> = self
-                    .agent
-                    .value(&fin.to_tensors(&spec, &device)?)?
-                    .to_vec1()?;
+                let fin = fin.to_tensors(&spec, &device)?;
+                let v: Vec<f32> = match &packed {
+                    Some(p) => p.value(&fin)?,
+                    None => self.agent.value(&fin)?.to_vec1()?,
+                };
                 for (&e, v) in truncated_envs.iter().zip(v) {
                     self.storage.final_values[step * n + e] = v;
                 }
@@ -592,10 +610,12 @@ impl Ppo {
         let t_rollout = t_start.elapsed().as_secs_f64();
 
         // ALGO LOGIC: bootstrap value if not done; GAE.
-        let next_value: Vec<f32> = self
-            .agent
-            .value(&self.next_obs.to_tensors(&spec, &device)?)?
-            .to_vec1()?;
+        let last = self.next_obs.to_tensors(&spec, &device)?;
+        let next_value: Vec<f32> = match &packed {
+            Some(p) => p.value(&last)?,
+            None => self.agent.value(&last)?.to_vec1()?,
+        };
+        drop(packed);
         let st = &self.storage;
         let (advantages, returns) = gae(
             &st.rewards,
