@@ -149,6 +149,20 @@ const LANES: usize = 16;
 /// Output positions per weight-gradient pass (see [`Plan::backward`]).
 const DW_POSITIONS: usize = 256;
 
+/// `labels` in `n` chunks of `chunk` (the output's blocks), or `n` empty slices when empty.
+fn label_blocks(labels: &mut [u64], n: usize, chunk: usize) -> Vec<&mut [u64]> {
+    if labels.is_empty() {
+        (0..n).map(|_| <&mut [u64]>::default()).collect()
+    } else {
+        labels.chunks_mut(chunk).collect()
+    }
+}
+
+/// The label of a window not known to equal any other (see [`Plan::row_labels`]).
+const NO_LABEL: u64 = u64::MAX;
+/// Distinct labels a block computes once each; windows of further labels are computed.
+const MAX_LABELS: usize = 16;
+
 /// What the kernel does with a finished tile.
 #[derive(Clone, Copy)]
 struct Epilogue<'a> {
@@ -609,7 +623,7 @@ fn tiles(
     b: &[f32],
     b_stride: usize,
     vecs: usize,
-    mut out: OutBuf<'_>,
+    out: &mut OutBuf<'_>,
     rows_out: &[usize],
     epi: Epilogue<'_>,
     fast: Option<Simd>,
@@ -649,21 +663,19 @@ fn tiles(
                 && rows_a.len().is_multiple_of(8)
                 && !rows_a.len().is_multiple_of(10) =>
             {
-                group::<8, 1>(
-                    a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
-                )
+                group::<8, 1>(a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast)
             }
             1 => group::<{ tile_rows(1) }, 1>(
-                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
             ),
             2 => group::<{ tile_rows(2) }, 2>(
-                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
             ),
             3 => group::<{ tile_rows(3) }, 3>(
-                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
             ),
             _ => group::<{ tile_rows(4) }, 4>(
-                a, rows_a, steps, b, b_stride, v0, &mut out, rows_out, e, fast,
+                a, rows_a, steps, b, b_stride, v0, out, rows_out, e, fast,
             ),
         }
         v0 += vg;
@@ -943,6 +955,24 @@ impl Plan {
     }
 
     fn forward_src(&self, x: Src<'_>, w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+        self.forward_labelled(x, None, w, bias, relu).0
+    }
+
+    /// [`Plan::forward_src`] that computes each distinct uniform window once (see
+    /// [`Plan::row_labels`]) and copies its output to the other windows of the same label:
+    /// they have the same inputs in the same order, so the same output bit for bit. The
+    /// masked images are mostly fill (83–99 % of the first layer's 4×4 windows in DOCIR's
+    /// and OCR's groups), and so are the next layers' windows over it. `labels_in` labels
+    /// the input's positions (the previous layer's output labels); the output's labels are
+    /// returned for the next layer, `None` where nothing is labelled.
+    fn forward_labelled(
+        &self,
+        x: Src<'_>,
+        labels_in: Option<&[u64]>,
+        w: &[f32],
+        bias: &[f32],
+        relu: bool,
+    ) -> (Vec<f32>, Option<Vec<u64>>) {
         let g = &self.g;
         let (o, p) = (g.o, g.p());
         let wp = self.pack(w, true);
@@ -954,13 +984,16 @@ impl Plan {
             relu,
             accumulate: false,
         };
-        let block = |bi: usize, out_b: OutBuf<'_>| {
+        let labelled = self.labels_apply(x, labels_in);
+        let block = |bi: usize, mut out_b: OutBuf<'_>, lab_b: &mut [u64]| {
             let nb = out_b.len / (p * o);
             let i0 = bi * bsz;
+            if labelled {
+                self.row_labels(x, labels_in, i0, nb, lab_b);
+            }
             #[cfg(target_arch = "x86_64")]
             if let (true, Some(cpu)) = (self.patch, self.fast.and_then(Simd::avx512)) {
                 // Images read in place (u8 converted in the kernel, no f32 block).
-                let mut out_b = out_b;
                 let out = out_b.as_uninit();
                 for (i, oi) in out.chunks_exact_mut(p * o).enumerate() {
                     avx512::patch_forward(cpu, x.image(i0 + i, g.img()), g, w, bias, relu, oi);
@@ -971,39 +1004,217 @@ impl Plan {
             let xb: &[f32] = &xb;
             let rows_a = self.corners_of(nb);
             let rows_out: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
+            if !labelled {
+                tiles(
+                    xb,
+                    &rows_a,
+                    &self.taps,
+                    &wp,
+                    o,
+                    o / LANES,
+                    &mut out_b,
+                    &rows_out,
+                    epi,
+                    self.fast,
+                );
+                return;
+            }
+            // One row computed per label, the rest copied from it.
+            let mut reps: Vec<(u64, usize)> = Vec::new();
+            let mut dups: Vec<(usize, usize)> = Vec::new();
+            let (mut ca, mut co) = (Vec::with_capacity(nb * p), Vec::with_capacity(nb * p));
+            for (r, &l) in lab_b.iter().enumerate() {
+                if l != NO_LABEL {
+                    if let Some(&(_, rep)) = reps.iter().find(|(k, _)| *k == l) {
+                        dups.push((r, rep));
+                        continue;
+                    }
+                    if reps.len() < MAX_LABELS {
+                        reps.push((l, r));
+                    }
+                }
+                ca.push(rows_a[r]);
+                co.push(rows_out[r]);
+            }
             tiles(
                 xb,
-                &rows_a,
+                &ca,
                 &self.taps,
                 &wp,
                 o,
                 o / LANES,
-                out_b,
-                &rows_out,
+                &mut out_b,
+                &co,
                 epi,
                 self.fast,
             );
+            match self.fast {
+                Some(_) => {
+                    let out = out_b.as_uninit();
+                    for &(r, rep) in &dups {
+                        out.copy_within(rows_out[rep]..rows_out[rep] + o, rows_out[r]);
+                    }
+                }
+                None => {
+                    let out = out_b.as_slice();
+                    for &(r, rep) in &dups {
+                        out.copy_within(rows_out[rep]..rows_out[rep] + o, rows_out[r]);
+                    }
+                }
+            }
         };
+        let mut labels = vec![NO_LABEL; if labelled { g.n * p } else { 0 }];
+        let nblocks = g.n.div_ceil(bsz.max(1));
+        let lab_chunk = (bsz * p).max(1);
         if self.fast.is_none() {
             let mut out = vec![0f32; len];
             out.par_chunks_mut(block_len)
+                .zip(label_blocks(&mut labels, nblocks, lab_chunk))
                 .enumerate()
-                .for_each(|(bi, ob)| block(bi, OutBuf::init(ob)));
-            return out;
+                .for_each(|(bi, (ob, lb))| block(bi, OutBuf::init(ob), lb));
+            return (out, labelled.then_some(labels));
         }
         // The output is written once, so it is not zeroed first (that pass cost ~6 % of an
         // inference step).
         let mut out: Vec<f32> = Vec::with_capacity(len);
         out.spare_capacity_mut()[..len]
             .par_chunks_mut(block_len)
+            .zip(label_blocks(&mut labels, nblocks, lab_chunk))
             .enumerate()
-            .for_each(|(bi, ob)| block(bi, OutBuf::uninit(ob)));
-        // SAFETY: the blocks cover 0..len, and in each the tiles store every element: rows
-        // i·o for all nb·p positions × all o/16 vectors, the first pass over the steps without
-        // accumulation; `patch_forward` stores all p·16 of each image (a panic before this
-        // line leaves the Vec empty).
+            .for_each(|(bi, (ob, lb))| block(bi, OutBuf::uninit(ob), lb));
+        // SAFETY: the blocks cover 0..len, and in each every element is stored: the tiles
+        // store rows i·o of the positions they compute × all o/16 vectors (the first pass over
+        // the steps without accumulation), and each other position's row is copied from a
+        // computed one after the tiles; `patch_forward` stores all p·16 of each image (a
+        // panic before this line leaves the Vec empty).
         unsafe { out.set_len(len) };
-        out
+        (out, labelled.then_some(labels))
+    }
+
+    /// Whether [`Plan::row_labels`] labels this layer's windows: the images' layer read as
+    /// `u8` (at most 7 channels, a label packs one byte each), or a channels-last layer whose
+    /// input positions are labelled.
+    fn labels_apply(&self, x: Src<'_>, labels_in: Option<&[u64]>) -> bool {
+        let g = &self.g;
+        if !SHARE_WINDOWS.with(core::cell::Cell::get) {
+            return false;
+        }
+        match (self.input, x, labels_in) {
+            (ActLayout::Nchw, Src::U8 { .. }, _) => g.c <= 7,
+            (ActLayout::Nhwc, _, Some(l)) => l.len() == g.n * g.h * g.w,
+            _ => false,
+        }
+    }
+
+    /// The label of each window of images `i0..i0 + nb` (`out`: `nb · p` of them): equal
+    /// labels mean equal window contents, [`NO_LABEL`] that the window is not known to
+    /// equal any other. On the images (`u8`, NCHW), a window whose every channel holds one
+    /// value is labelled with those values; on a labelled channels-last input, a window
+    /// whose every position has the same label takes that label (the previous layer gave
+    /// those positions the same output, so the window holds the same values).
+    fn row_labels(
+        &self,
+        x: Src<'_>,
+        labels_in: Option<&[u64]>,
+        i0: usize,
+        nb: usize,
+        out: &mut [u64],
+    ) {
+        let g = &self.g;
+        let p = g.p();
+        match (self.input, x, labels_in) {
+            (ActLayout::Nchw, Src::U8 { .. }, _)
+                if g.kw == 4
+                    && g.kh == 4
+                    && g.stride == 4
+                    && g.w == 4 * g.ow
+                    && g.ow.is_multiple_of(2) =>
+            {
+                // The compact encoder's first layer: two windows' rows at a time, as one u64
+                // against their first bytes spread over each window's four.
+                let plane = g.h * g.w;
+                let word = |img: &[u8], at: usize| -> u64 {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(&img[at..at + 8]);
+                    u64::from_le_bytes(b)
+                };
+                for (i, lab) in out.chunks_exact_mut(p).enumerate().take(nb) {
+                    let Image::U8(img, _) = x.image(i0 + i, g.img()) else {
+                        lab.fill(NO_LABEL);
+                        continue;
+                    };
+                    lab.fill(0);
+                    for ci in 0..g.c {
+                        for oy in 0..g.oh {
+                            let base = ci * plane + oy * 4 * g.w;
+                            for j in 0..g.ow / 2 {
+                                let first = word(img, base + 8 * j);
+                                let spread = (first & 0x0000_00FF_0000_00FF) * 0x0101_0101;
+                                let mut diff = first ^ spread;
+                                for ky in 1..4 {
+                                    diff |= word(img, base + ky * g.w + 8 * j) ^ spread;
+                                }
+                                for (half, shift) in [(0, 0u32), (1, 32)] {
+                                    let l = &mut lab[oy * g.ow + 2 * j + half];
+                                    if *l == NO_LABEL {
+                                        continue;
+                                    }
+                                    *l = if (diff >> shift) & 0xFFFF_FFFF == 0 {
+                                        *l | ((first >> shift) & 0xFF) << (8 * ci)
+                                    } else {
+                                        NO_LABEL
+                                    };
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            (ActLayout::Nchw, Src::U8 { .. }, _) => {
+                let plane = g.h * g.w;
+                for (i, lab) in out.chunks_exact_mut(p).enumerate().take(nb) {
+                    let Image::U8(img, _) = x.image(i0 + i, g.img()) else {
+                        lab.fill(NO_LABEL);
+                        continue;
+                    };
+                    for (l, &corner) in lab.iter_mut().zip(&self.corners) {
+                        let mut key = 0u64;
+                        let mut uniform = true;
+                        'ch: for ci in 0..g.c {
+                            let first = img[corner + ci * plane];
+                            for ky in 0..g.kh {
+                                let at = corner + ci * plane + ky * g.w;
+                                if img[at..at + g.kw].iter().any(|&v| v != first) {
+                                    uniform = false;
+                                    break 'ch;
+                                }
+                            }
+                            key |= u64::from(first) << (8 * ci);
+                        }
+                        *l = if uniform { key } else { NO_LABEL };
+                    }
+                }
+            }
+            (ActLayout::Nhwc, _, Some(lin)) => {
+                let (h, w) = (g.h, g.w);
+                for (i, lab) in out.chunks_exact_mut(p).enumerate().take(nb) {
+                    let li = &lin[(i0 + i) * h * w..(i0 + i + 1) * h * w];
+                    for (r, l) in lab.iter_mut().enumerate() {
+                        let (oy, ox) = (r / g.ow, r % g.ow);
+                        let base = oy * g.stride * w + ox * g.stride;
+                        let first = li[base];
+                        let same = first != NO_LABEL
+                            && (0..g.kh).all(|ky| {
+                                li[base + ky * w..base + ky * w + g.kw]
+                                    .iter()
+                                    .all(|&v| v == first)
+                            });
+                        *l = if same { first } else { NO_LABEL };
+                    }
+                }
+            }
+            _ => out.fill(NO_LABEL),
+        }
     }
 
     /// (dx if asked, dW `[O, C, KH, KW]`, db) from the output gradient `gm` (ReLU mask applied).
@@ -1061,7 +1272,7 @@ impl Plan {
                     &gb[p0 * o..],
                     o,
                     o / LANES,
-                    OutBuf::init(&mut dwp),
+                    &mut OutBuf::init(&mut dwp),
                     &dw_rows,
                     acc_epi,
                     self.fast,
@@ -1086,7 +1297,7 @@ impl Plan {
                         &wq[ky * span..],
                         k,
                         span / LANES,
-                        OutBuf::init(dxb),
+                        &mut OutBuf::init(dxb),
                         &rows_out,
                         acc_epi,
                         self.fast,
@@ -1143,6 +1354,16 @@ impl Plan {
 
 std::thread_local! {
     static FORCE_PORTABLE: core::cell::Cell<bool> = const { core::cell::Cell::new(false) };
+}
+
+std::thread_local! {
+    static SHARE_WINDOWS: core::cell::Cell<bool> = const { core::cell::Cell::new(true) };
+}
+
+/// Whether later convolution stacks on this thread compute each distinct uniform window once
+/// (the default, `true`; the same outputs bit for bit either way): for tests and benchmarks.
+pub fn set_share_windows(on: bool) {
+    SHARE_WINDOWS.with(|c| c.set(on));
 }
 
 /// Makes later [`conv2d_nhwc`] calls on this thread use the portable kernel even on AVX-512
@@ -1248,7 +1469,7 @@ impl DenseRows {
             &self.w,
             o,
             o / LANES,
-            OutBuf::init(&mut y),
+            &mut OutBuf::init(&mut y),
             &rows_out,
             epi,
             self.fast,
@@ -1635,14 +1856,17 @@ impl CustomOp3 for ConvStack {
         }
         let mut saved: Vec<Vec<f32>> = Vec::with_capacity(last);
         let mut out = Vec::new();
+        let mut labels: Option<Vec<u64>> = None;
         for (l, plan) in self.plans.iter().enumerate() {
             let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
-            let y = plan.forward_src(
+            let (y, lab) = plan.forward_labelled(
                 input,
+                labels.as_deref(),
                 &w[self.w_off[l]..self.w_off[l + 1]],
                 &b[self.b_off[l]..self.b_off[l + 1]],
                 self.relu[l],
             );
+            labels = lab;
             if l < last {
                 saved.push(y);
             } else {
@@ -2120,6 +2344,111 @@ mod tests {
 
     #[test]
     fn a_stack_on_u8_views_is_the_stack_on_their_f32_images_bit_for_bit() {
+        // Random images, and masked ones: mostly the fill (white, mask 0) with a few
+        // objects, one of them a single colour, and a group that is fill alone, so the
+        // forward's shared windows (`Plan::row_labels`) are taken at every layer.
+        for masked in [false, true] {
+            // Compact (the first layer's u64 test) and NatureCNN (the general one).
+            for stack in [&[(16, 4), (32, 3), (32, 3)], &[(32, 8), (64, 4), (64, 3)]] {
+                stack_on_u8_views(masked, stack);
+            }
+        }
+    }
+
+    /// `count` images `[c, h, h]` as the masks make them: the fill (white, mask 0) with up
+    /// to two random objects, and in every third a 12 × 24 block of one colour.
+    fn masked_images(count: usize, c: usize, h: usize, rng: &mut ChaCha8Rng) -> Vec<u8> {
+        let plane = h * h;
+        let mut data: Vec<u8> = (0..count * c * plane)
+            .map(|_| rng.random_range(0..=255u8))
+            .collect();
+        for (im, img) in data.chunks_exact_mut(c * plane).enumerate() {
+            let keep: Vec<(usize, usize, usize)> = (0..im % 3)
+                .map(|_| {
+                    let s = rng.random_range(3..20);
+                    (rng.random_range(0..h - s), rng.random_range(0..h - s), s)
+                })
+                .collect();
+            let flat = rng.random_range(0..h - 12);
+            for y in 0..h {
+                for x in 0..h {
+                    let inside = keep
+                        .iter()
+                        .any(|&(y0, x0, s)| (y0..y0 + s).contains(&y) && (x0..x0 + s).contains(&x));
+                    let block = im % 3 == 2 && (flat..flat + 12).contains(&y) && x < 24;
+                    for ci in 0..c {
+                        let v = &mut img[ci * plane + y * h + x];
+                        if block {
+                            *v = [40, 200, 90, 255][ci % 4];
+                        } else if !inside {
+                            *v = if ci == 3 { 0 } else { 255 };
+                        }
+                    }
+                }
+            }
+        }
+        data
+    }
+
+    /// The encoder's stack on masked images, sharing windows and not, forward and backward
+    /// alternated (fastest of 15 each), one view of a minibatch (256 samples × 3 groups):
+    /// `cargo test --release -p docir-policy shared_windows_rates -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "timing, not a check"]
+    fn shared_windows_rates() {
+        use std::time::Instant;
+        crate::allocator::tune_allocator();
+        let dev = &Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (n, groups, c, h) = (256, 3, 4, 64);
+        let images = Tensor::from_vec(
+            masked_images(n * groups, c, h, &mut rng),
+            (n, 1, groups, c, h, h),
+            dev,
+        )
+        .unwrap();
+        let mut vars = Vec::new();
+        let mut ci = c;
+        for &(o, k) in &[(16usize, 4usize), (32, 3), (32, 3)] {
+            let w =
+                Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev).unwrap();
+            let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
+            vars.push((Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()));
+            ci = o;
+        }
+        let specs = [ConvSpec::new(4), ConvSpec::new(2), ConvSpec::new(1)];
+        let layers: Vec<(&Tensor, &Tensor, ConvSpec)> = vars
+            .iter()
+            .zip(&specs)
+            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), *s))
+            .collect();
+        let (mut fwd, mut bwd) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
+        for _ in 0..15 {
+            for (i, share) in [true, false].into_iter().enumerate() {
+                set_share_windows(share);
+                let t0 = Instant::now();
+                let y = conv_stack_images(&images, 0, &layers).unwrap();
+                fwd[i].push(t0.elapsed().as_secs_f64());
+                let t0 = Instant::now();
+                core::hint::black_box(y.sum_all().unwrap().backward().unwrap());
+                bwd[i].push(t0.elapsed().as_secs_f64());
+            }
+        }
+        set_share_windows(true);
+        let best = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[0] * 1e3
+        };
+        println!(
+            "forward: shared {:.2} ms, every window {:.2} ms; backward {:.2} / {:.2} ms",
+            best(&mut fwd[0]),
+            best(&mut fwd[1]),
+            best(&mut bwd[0]),
+            best(&mut bwd[1])
+        );
+    }
+
+    fn stack_on_u8_views(masked: bool, stack: &[(usize, usize)]) {
         let dev = &Device::Cpu;
         let bits = |t: &Tensor| -> Vec<u32> {
             let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -2128,11 +2457,15 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(31);
         let (n, views, groups, c, h) = (3, 2, 3, 4, 64);
         let len = n * views * groups * c * h * h;
-        let data: Vec<u8> = (0..len).map(|_| rng.random_range(0..=255u8)).collect();
+        let data = if masked {
+            masked_images(n * views * groups, c, h, &mut rng)
+        } else {
+            (0..len).map(|_| rng.random_range(0..=255u8)).collect()
+        };
         let images = Tensor::from_vec(data, (n, views, groups, c, h, h), dev).unwrap();
         let mut vars = Vec::new();
         let mut ci = c;
-        for &(o, k) in &[(16usize, 4usize), (32, 3), (32, 3)] {
+        for &(o, k) in stack {
             let w =
                 Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev).unwrap();
             let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
@@ -2163,7 +2496,7 @@ mod tests {
                 for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
                     assert!(
                         a == b,
-                        "view {view}, portable {portable}: tensor {i} differs"
+                        "masked {masked}, view {view}, portable {portable}: tensor {i} differs"
                     );
                 }
             }
