@@ -158,6 +158,15 @@ fn label_blocks(labels: &mut [u64], n: usize, chunk: usize) -> Vec<&mut [u64]> {
     }
 }
 
+/// The taps of a layer that are 0 in every window of one label (see [`Plan::zero_taps`]).
+struct ZeroTaps {
+    label: u64,
+    /// Per tap, in the packed weight's order.
+    zero: Vec<bool>,
+    /// The layer's window labels.
+    labels: Vec<u64>,
+}
+
 /// The label of a window not known to equal any other (see [`Plan::row_labels`]).
 const NO_LABEL: u64 = u64::MAX;
 /// Distinct labels a block computes once each; windows of further labels are computed.
@@ -1239,6 +1248,75 @@ impl Plan {
         input_grad: bool,
         dx_mask: Option<&[f32]>,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+        self.backward_skipping(x, w, gm, input_grad, dx_mask, None)
+    }
+
+    /// For the weight gradient: the taps that are 0 in every window of the most common
+    /// label (`labels`: this layer's window labels from the forward), or `None` when no
+    /// tap is. The images' label holds the bytes themselves; a channels-last input's value
+    /// is read at a position of that label in `prev` (the input and its labels).
+    fn zero_taps(
+        &self,
+        x: Src<'_>,
+        labels: &[u64],
+        prev: Option<(&[f32], Option<&[u64]>)>,
+    ) -> Option<ZeroTaps> {
+        let g = &self.g;
+        // More than one vector group would chunk each group's steps differently (see
+        // `group`); the encoders' layers have at most four vectors.
+        if g.o / LANES > 4 {
+            return None;
+        }
+        // The most common label (the fill's, in masked images).
+        let mut counts: Vec<(u64, usize)> = Vec::new();
+        for &l in labels.iter().filter(|&&l| l != NO_LABEL) {
+            match counts.iter().position(|(k, _)| *k == l) {
+                Some(i) => counts[i].1 += 1,
+                None if counts.len() < MAX_LABELS => counts.push((l, 1)),
+                None => {}
+            }
+        }
+        let (label, _) = counts.into_iter().max_by_key(|&(_, n)| n)?;
+        let zero_channel: Vec<bool> = match (self.input, x, prev) {
+            (ActLayout::Nchw, Src::U8 { .. }, _) => {
+                (0..g.c).map(|ci| (label >> (8 * ci)) & 0xFF == 0).collect()
+            }
+            (ActLayout::Nhwc, _, Some((y, Some(lin)))) => {
+                let at = lin.iter().position(|&l| l == label)?;
+                y.get(at * g.c..(at + 1) * g.c)?
+                    .iter()
+                    .map(|&v| v == 0.0)
+                    .collect()
+            }
+            _ => return None,
+        };
+        let per = g.kh * g.kw;
+        let zero: Vec<bool> = (0..g.k())
+            .map(|t| match self.input {
+                ActLayout::Nchw => zero_channel[t / per],
+                ActLayout::Nhwc => zero_channel[t % g.c],
+            })
+            .collect();
+        zero.iter().any(|&z| z).then(|| ZeroTaps {
+            label,
+            zero,
+            labels: labels.to_vec(),
+        })
+    }
+
+    /// [`Plan::backward_src`]; with `zeros`, the weight gradient of each tap that is 0 in
+    /// the windows of `zeros.label` leaves those windows' products out: each is ±0, and a
+    /// sum that starts at +0 is unchanged by adding ±0, so the gradient is the same bit for
+    /// bit (the positions keep their chunks; only terms inside a chunk are left out).
+    fn backward_skipping(
+        &self,
+        x: Src<'_>,
+        w: &[f32],
+        gm: &[f32],
+        input_grad: bool,
+        dx_mask: Option<&[f32]>,
+        zeros: Option<&ZeroTaps>,
+    ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
         let bsz = self.block();
@@ -1261,22 +1339,82 @@ impl Plan {
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
+            // The taps split by whether they are 0 in the label's windows.
+            let split = zeros.map(|z| {
+                let pick = |want: bool| -> (Vec<usize>, Vec<usize>) {
+                    (0..k)
+                        .filter(|&t| z.zero[t] == want)
+                        .map(|t| (self.taps[t], dw_rows[t]))
+                        .unzip()
+                };
+                (
+                    pick(false),
+                    pick(true),
+                    &z.labels[i0 * p..(i0 + nb) * p],
+                    z.label,
+                )
+            });
             // Every tile of taps streams the positions' inputs and gradients: a few hundred
             // positions at a time keep both in L2.
             for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
                 let p0 = pi * DW_POSITIONS;
+                let Some(((taps_nz, rows_nz), (taps_z, rows_z), lab, label)) = &split else {
+                    tiles(
+                        xb,
+                        &self.taps,
+                        cs,
+                        &gb[p0 * o..],
+                        o,
+                        o / LANES,
+                        &mut OutBuf::init(&mut dwp),
+                        &dw_rows,
+                        acc_epi,
+                        self.fast,
+                    );
+                    continue;
+                };
                 tiles(
                     xb,
-                    &self.taps,
+                    taps_nz,
                     cs,
                     &gb[p0 * o..],
                     o,
                     o / LANES,
                     &mut OutBuf::init(&mut dwp),
-                    &dw_rows,
+                    rows_nz,
                     acc_epi,
                     self.fast,
                 );
+                // The zero taps over the chunk's other windows, their gradients gathered, in
+                // the steps' chunks of `group` (one partial sum each, added in order): a
+                // chunk's sum without its ±0 terms is the same, an empty one added nothing.
+                let kc = (4096 / o).max(1);
+                for c0 in (0..cs.len()).step_by(kc) {
+                    let keep: Vec<usize> = (c0..(c0 + kc).min(cs.len()))
+                        .filter(|&j| lab[p0 + j] != *label)
+                        .collect();
+                    if keep.is_empty() {
+                        continue;
+                    }
+                    let cs_k: Vec<usize> = keep.iter().map(|&j| cs[j]).collect();
+                    let mut gk = Vec::with_capacity(keep.len() * o);
+                    for &j in &keep {
+                        gk.extend_from_slice(&gb[(p0 + j) * o..(p0 + j + 1) * o]);
+                    }
+                    let mut out = OutBuf::init(&mut dwp);
+                    tiles(
+                        xb,
+                        taps_z,
+                        &cs_k,
+                        &gk,
+                        o,
+                        o / LANES,
+                        &mut out,
+                        rows_z,
+                        acc_epi,
+                        self.fast,
+                    );
+                }
             }
             let mut db = vec![0f32; o];
             for row in gb.chunks_exact(o) {
@@ -1749,6 +1887,7 @@ impl ConvStack {
             plans,
             images,
             saved: std::sync::Mutex::new(Vec::new()),
+            saved_labels: std::sync::Mutex::new(Vec::new()),
         }))
     }
 
@@ -1825,6 +1964,9 @@ struct ConvStack {
     images: Option<ImageView>,
     /// The outputs of every layer but the last (the last is the op's result).
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
+    /// Each layer's window labels from the forward ([`Plan::row_labels`]), for the weight
+    /// gradient's skipped zeros.
+    saved_labels: std::sync::Mutex<Vec<Option<Vec<u64>>>>,
 }
 
 impl CustomOp3 for ConvStack {
@@ -1856,17 +1998,17 @@ impl CustomOp3 for ConvStack {
         }
         let mut saved: Vec<Vec<f32>> = Vec::with_capacity(last);
         let mut out = Vec::new();
-        let mut labels: Option<Vec<u64>> = None;
+        let mut labels: Vec<Option<Vec<u64>>> = Vec::with_capacity(last + 1);
         for (l, plan) in self.plans.iter().enumerate() {
             let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
             let (y, lab) = plan.forward_labelled(
                 input,
-                labels.as_deref(),
+                labels.last().and_then(Option::as_deref),
                 &w[self.w_off[l]..self.w_off[l + 1]],
                 &b[self.b_off[l]..self.b_off[l + 1]],
                 self.relu[l],
             );
-            labels = lab;
+            labels.push(lab);
             if l < last {
                 saved.push(y);
             } else {
@@ -1877,6 +2019,10 @@ impl CustomOp3 for ConvStack {
             .saved
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = saved;
+        *self
+            .saved_labels
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = labels;
         let g = &self.plans[last].g;
         Ok((CpuStorage::F32(out), Shape::from((g.n, g.oh, g.ow, g.o))))
     }
@@ -1925,11 +2071,20 @@ impl CustomOp3 for ConvStack {
         };
         let mut dws: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
         let mut dbs: Vec<Vec<f32>> = vec![Vec::new(); last + 1];
+        let labels = self
+            .saved_labels
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         for l in (0..=last).rev() {
             let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
             let mask = (l > 0 && self.relu[l - 1]).then(|| saved[l - 1].as_slice());
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
-            let (dx, dwl, dbl) = self.plans[l].backward_src(input, wl, &g, l > 0, mask);
+            let zeros = labels.get(l).and_then(Option::as_deref).and_then(|lab| {
+                let prev = (l > 0).then(|| (&saved[l - 1][..], labels[l - 1].as_deref()));
+                self.plans[l].zero_taps(input, lab, prev)
+            });
+            let (dx, dwl, dbl) =
+                self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, zeros.as_ref());
             dws[l] = dwl;
             dbs[l] = dbl;
             if let Some(dx) = dx {
