@@ -158,6 +158,37 @@ fn label_blocks(labels: &mut [u64], n: usize, chunk: usize) -> Vec<&mut [u64]> {
     }
 }
 
+/// Bits `4j..4j + 4` set when the 4 × 4 window `j` of the 32 bytes at `at` (rows `w`
+/// apart) holds one value, its first byte: eight of the first layer's windows per call.
+///
+/// # Safety
+/// The CPU has AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn uniform4_avx2(img: &[u8], at: usize, w: usize) -> u32 {
+    use core::arch::x86_64::*;
+    assert!(
+        at + 3 * w + 32 <= img.len(),
+        "uniform4_avx2: band past the image"
+    );
+    let first = _mm256_setr_epi8(
+        0, 0, 0, 0, 4, 4, 4, 4, 8, 8, 8, 8, 12, 12, 12, 12, 0, 0, 0, 0, 4, 4, 4, 4, 8, 8, 8, 8, 12,
+        12, 12, 12,
+    );
+    let p = img.as_ptr().wrapping_add(at);
+    // SAFETY: the four 32-byte rows at p + ky·w lie inside `img` (asserted above).
+    unsafe {
+        let r0 = _mm256_loadu_si256(p.cast());
+        let spread = _mm256_shuffle_epi8(r0, first);
+        let mut eq = _mm256_cmpeq_epi8(r0, spread);
+        for ky in 1..4 {
+            let r = _mm256_loadu_si256(p.add(ky * w).cast());
+            eq = _mm256_and_si256(eq, _mm256_cmpeq_epi8(r, spread));
+        }
+        _mm256_movemask_epi8(eq) as u32
+    }
+}
+
 /// The taps of a layer that are 0 in every window of one label (see [`Plan::zero_taps`]).
 struct ZeroTaps {
     label: u64,
@@ -1147,6 +1178,8 @@ impl Plan {
                     b.copy_from_slice(&img[at..at + 8]);
                     u64::from_le_bytes(b)
                 };
+                #[cfg(target_arch = "x86_64")]
+                let avx2 = g.w.is_multiple_of(32) && std::arch::is_x86_feature_detected!("avx2");
                 for (i, lab) in out.chunks_exact_mut(p).enumerate().take(nb) {
                     let Image::U8(img, _) = x.image(i0 + i, g.img()) else {
                         lab.fill(NO_LABEL);
@@ -1156,6 +1189,26 @@ impl Plan {
                     for ci in 0..g.c {
                         for oy in 0..g.oh {
                             let base = ci * plane + oy * 4 * g.w;
+                            #[cfg(target_arch = "x86_64")]
+                            if avx2 {
+                                for q in 0..g.w / 32 {
+                                    let at = base + 32 * q;
+                                    // SAFETY: checked just above: the CPU has AVX2.
+                                    let m = unsafe { uniform4_avx2(img, at, g.w) };
+                                    for j in 0..8 {
+                                        let l = &mut lab[oy * g.ow + 8 * q + j];
+                                        if *l == NO_LABEL {
+                                            continue;
+                                        }
+                                        *l = if (m >> (4 * j)) & 0xF == 0xF {
+                                            *l | u64::from(img[at + 4 * j]) << (8 * ci)
+                                        } else {
+                                            NO_LABEL
+                                        };
+                                    }
+                                }
+                                continue;
+                            }
                             for j in 0..g.ow / 2 {
                                 let first = word(img, base + 8 * j);
                                 let spread = (first & 0x0000_00FF_0000_00FF) * 0x0101_0101;
@@ -2508,6 +2561,57 @@ mod tests {
                 stack_on_u8_views(masked, stack);
             }
         }
+    }
+
+    #[test]
+    fn image_windows_are_labelled_by_their_one_value() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let (n, c, h) = (6, 4, 64);
+        let data = masked_images(n, c, h, &mut rng);
+        let plan = Plan::new(
+            &[n, c, h, h],
+            ActLayout::Nchw,
+            &[16, c, 4, 4],
+            ConvSpec::new(4),
+            Simd::detect(),
+        )
+        .unwrap();
+        let src = Src::U8 {
+            data: &data,
+            scale: 1.0 / 255.0,
+            views: 1,
+            view: 0,
+            groups: 1,
+        };
+        let p = plan.g.p();
+        let mut got = vec![0u64; n * p];
+        plan.row_labels(src, None, 0, n, &mut got);
+        let (plane, img) = (h * h, c * h * h);
+        let mut uniform = 0;
+        for i in 0..n {
+            for oy in 0..16 {
+                for ox in 0..16 {
+                    let at = |ci: usize, y: usize, x: usize| {
+                        data[i * img + ci * plane + (4 * oy + y) * h + 4 * ox + x]
+                    };
+                    let one = (0..c)
+                        .all(|ci| (0..4).all(|y| (0..4).all(|x| at(ci, y, x) == at(ci, 0, 0))));
+                    let want = if one {
+                        uniform += 1;
+                        (0..c).map(|ci| u64::from(at(ci, 0, 0)) << (8 * ci)).sum()
+                    } else {
+                        NO_LABEL
+                    };
+                    assert_eq!(
+                        got[i * p + oy * 16 + ox],
+                        want,
+                        "image {i}, window ({oy}, {ox})"
+                    );
+                }
+            }
+        }
+        // Both kinds are there.
+        assert!(uniform > n * p / 2 && uniform < n * p);
     }
 
     /// `count` images `[c, h, h]` as the masks make them: the fill (white, mask 0) with up
