@@ -194,6 +194,8 @@ struct ZeroTaps {
     label: u64,
     /// Per tap, in the packed weight's order.
     zero: Vec<bool>,
+    /// The output channels not 0 in the label's windows, when some are (a ReLU follows).
+    live_out: Option<Vec<usize>>,
     /// The layer's window labels.
     labels: Vec<u64>,
 }
@@ -1308,11 +1310,15 @@ impl Plan {
     /// label (`labels`: this layer's window labels from the forward), or `None` when no
     /// tap is. The images' label holds the bytes themselves; a channels-last input's value
     /// is read at a position of that label in `prev` (the input and its labels).
+    ///
+    /// With `y_out` (this layer's output, when a ReLU follows it) also the output channels
+    /// that are live in that label's windows: the others' gradient is 0 there.
     fn zero_taps(
         &self,
         x: Src<'_>,
         labels: &[u64],
         prev: Option<(&[f32], Option<&[u64]>)>,
+        y_out: Option<&[f32]>,
     ) -> Option<ZeroTaps> {
         let g = &self.g;
         // More than one vector group would chunk each group's steps differently (see
@@ -1335,14 +1341,23 @@ impl Plan {
                 (0..g.c).map(|ci| (label >> (8 * ci)) & 0xFF == 0).collect()
             }
             (ActLayout::Nhwc, _, Some((y, Some(lin)))) => {
-                let at = lin.iter().position(|&l| l == label)?;
-                y.get(at * g.c..(at + 1) * g.c)?
-                    .iter()
-                    .map(|&v| v == 0.0)
-                    .collect()
+                match lin.iter().position(|&l| l == label) {
+                    Some(at) => y
+                        .get(at * g.c..(at + 1) * g.c)?
+                        .iter()
+                        .map(|&v| v == 0.0)
+                        .collect(),
+                    None => vec![false; g.c],
+                }
             }
-            _ => return None,
+            _ => vec![false; g.c],
         };
+        let live_out: Option<Vec<usize>> = y_out.and_then(|y| {
+            let at = labels.iter().position(|&l| l == label)?;
+            let row = y.get(at * g.o..(at + 1) * g.o)?;
+            let live: Vec<usize> = (0..g.o).filter(|&oc| row[oc] > 0.0).collect();
+            (live.len() < g.o).then_some(live)
+        });
         let per = g.kh * g.kw;
         let zero: Vec<bool> = (0..g.k())
             .map(|t| match self.input {
@@ -1350,9 +1365,10 @@ impl Plan {
                 ActLayout::Nhwc => zero_channel[t % g.c],
             })
             .collect();
-        zero.iter().any(|&z| z).then(|| ZeroTaps {
+        (zero.iter().any(|&z| z) || live_out.is_some()).then(|| ZeroTaps {
             label,
             zero,
+            live_out,
             labels: labels.to_vec(),
         })
     }
@@ -1383,6 +1399,15 @@ impl Plan {
             relu: false,
             accumulate: true,
         };
+        // The packed weight's rows of the live channels (see the input gradient below).
+        let live_w: Option<Vec<f32>> = match (zeros.and_then(|z| z.live_out.as_ref()), &wq) {
+            (Some(live), Some(wq)) => Some(
+                live.iter()
+                    .flat_map(|&oc| wq[oc * k..(oc + 1) * k].iter().copied())
+                    .collect(),
+            ),
+            _ => None,
+        };
         // Per-block partial sums of dWp [K, O] and db, reduced below.
         let work = |bi: usize, dxb: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
             let i0 = bi * bsz;
@@ -1393,7 +1418,7 @@ impl Plan {
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
             // The taps split by whether they are 0 in the label's windows.
-            let split = zeros.map(|z| {
+            let split = zeros.filter(|z| z.zero.iter().any(|&t| t)).map(|z| {
                 let pick = |want: bool| -> (Vec<usize>, Vec<usize>) {
                     (0..k)
                         .filter(|&t| z.zero[t] == want)
@@ -1479,20 +1504,80 @@ impl Plan {
                 // One kernel row of taps (KW·C contiguous floats in NHWC) at a time.
                 let span = g.kw * g.c;
                 let rows_a: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
+                // Runs of rows in row order, each with its steps and weight rows: tiles of
+                // the label's windows take only the live channels (the others' gradient is
+                // 0 there, so their products are ±0). Each input still receives its windows'
+                // sums in row order, kernel row by kernel row, so dx is the same bit for bit.
+                let full = (0..nb * p, &chan_steps[..], &wq[..]);
+                let runs: Vec<(core::ops::Range<usize>, &[usize], &[f32])> = match (
+                    zeros
+                        .filter(|_| matches!(self.fast, Some(Simd::Avx2(_))))
+                        .and_then(|z| z.live_out.as_ref().map(|l| (z, l))),
+                    &live_w,
+                ) {
+                    (Some((z, live)), Some(lw)) => {
+                        let lab = &z.labels[i0 * p..(i0 + nb) * p];
+                        let mut runs: Vec<(core::ops::Range<usize>, &[usize], &[f32])> = Vec::new();
+                        for t0 in (0..nb * p).step_by(AVX2_ROWS) {
+                            let t1 = (t0 + AVX2_ROWS).min(nb * p);
+                            let shared = lab[t0..t1].iter().all(|&l| l == z.label);
+                            match runs.last_mut() {
+                                Some((r, st, _))
+                                    if (st.len() == live.len() && shared && st.len() < o)
+                                        || (st.len() == o && !shared) =>
+                                {
+                                    r.end = t1
+                                }
+                                _ if shared => runs.push((t0..t1, &live[..], &lw[..])),
+                                _ => runs.push((t0..t1, &chan_steps[..], &wq[..])),
+                            }
+                        }
+                        runs
+                    }
+                    _ => vec![full],
+                };
+                let mut out = OutBuf::init(dxb);
                 for ky in 0..g.kh {
                     let rows_out: Vec<usize> = corners.iter().map(|c| c + ky * g.w * g.c).collect();
-                    tiles(
-                        gb,
-                        &rows_a,
-                        &chan_steps,
-                        &wq[ky * span..],
-                        k,
-                        span / LANES,
-                        &mut OutBuf::init(dxb),
-                        &rows_out,
-                        acc_epi,
-                        self.fast,
-                    );
+                    if runs.len() == 1 && runs[0].1.len() == o {
+                        tiles(
+                            gb,
+                            &rows_a,
+                            &chan_steps,
+                            &wq[ky * span..],
+                            k,
+                            span / LANES,
+                            &mut out,
+                            &rows_out,
+                            acc_epi,
+                            self.fast,
+                        );
+                        continue;
+                    }
+                    // The AVX2 kernel adds onto the inputs vector by vector, each over all
+                    // rows in order (an input is one vector's column in one window and
+                    // another's in the next): the runs go inside that loop.
+                    for v in 0..span / LANES {
+                        let rows_v: Vec<usize> = rows_out.iter().map(|r| r + v * LANES).collect();
+                        for (r, steps, wr) in &runs {
+                            // No live channel: the tiles would add +0, which changes nothing.
+                            if steps.is_empty() {
+                                continue;
+                            }
+                            tiles(
+                                gb,
+                                &rows_a[r.clone()],
+                                steps,
+                                &wr[ky * span + v * LANES..],
+                                k,
+                                1,
+                                &mut out,
+                                &rows_v[r.clone()],
+                                acc_epi,
+                                self.fast,
+                            );
+                        }
+                    }
                 }
             }
             (dwp, db)
@@ -2134,7 +2219,8 @@ impl CustomOp3 for ConvStack {
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
             let zeros = labels.get(l).and_then(Option::as_deref).and_then(|lab| {
                 let prev = (l > 0).then(|| (&saved[l - 1][..], labels[l - 1].as_deref()));
-                self.plans[l].zero_taps(input, lab, prev)
+                let y_out = if l < last { &saved[l][..] } else { y_last };
+                self.plans[l].zero_taps(input, lab, prev, self.relu[l].then_some(y_out))
             });
             let (dx, dwl, dbl) =
                 self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, zeros.as_ref());
