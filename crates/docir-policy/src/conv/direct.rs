@@ -1289,21 +1289,7 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-        self.backward_src(Src::F32(x), w, gm, input_grad, None)
-    }
-
-    /// [`Plan::backward`] on any source; with `dx_mask`, the input gradient is zeroed where
-    /// `dx_mask` (the previous layer's ReLU output, the input) is not positive, block by
-    /// block while the block is in cache (the same values as masking afterwards).
-    fn backward_src(
-        &self,
-        x: Src<'_>,
-        w: &[f32],
-        gm: &[f32],
-        input_grad: bool,
-        dx_mask: Option<&[f32]>,
-    ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-        self.backward_skipping(x, w, gm, input_grad, dx_mask, None)
+        self.backward_skipping(Src::F32(x), w, gm, input_grad, None, None)
     }
 
     /// For the weight gradient: the taps that are 0 in every window of the most common
@@ -1373,10 +1359,13 @@ impl Plan {
         })
     }
 
-    /// [`Plan::backward_src`]; with `zeros`, the weight gradient of each tap that is 0 in
-    /// the windows of `zeros.label` leaves those windows' products out: each is ±0, and a
-    /// sum that starts at +0 is unchanged by adding ±0, so the gradient is the same bit for
-    /// bit (the positions keep their chunks; only terms inside a chunk are left out).
+    /// [`Plan::backward`] on any source. With `dx_mask`, the input gradient is zeroed where
+    /// `dx_mask` (the previous layer's ReLU output, the input) is not positive, block by
+    /// block while the block is in cache (the same values as masking afterwards). With
+    /// `zeros`, the products that are ±0 in the windows of `zeros.label` are left out (a sum
+    /// that starts at +0 is unchanged by adding ±0, so the gradients are the same bit for
+    /// bit): the weight gradient's zero taps, in the same step chunks, and on AVX2 the input
+    /// gradient's dead output channels.
     fn backward_skipping(
         &self,
         x: Src<'_>,
@@ -2752,21 +2741,8 @@ mod tests {
             dev,
         )
         .unwrap();
-        let mut vars = Vec::new();
-        let mut ci = c;
-        for &(o, k) in &[(16usize, 4usize), (32, 3), (32, 3)] {
-            let w =
-                Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev).unwrap();
-            let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
-            vars.push((Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()));
-            ci = o;
-        }
-        let specs = [ConvSpec::new(4), ConvSpec::new(2), ConvSpec::new(1)];
-        let layers: Vec<(&Tensor, &Tensor, ConvSpec)> = vars
-            .iter()
-            .zip(&specs)
-            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), *s))
-            .collect();
+        let vars = stack_vars(c, &[(16, 4), (32, 3), (32, 3)], &mut rng);
+        let layers = stack_layers(&vars);
         let (mut fwd, mut bwd) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
         for _ in 0..15 {
             for (i, share) in [true, false].into_iter().enumerate() {
@@ -2793,6 +2769,32 @@ mod tests {
         );
     }
 
+    /// Random weights and biases of a stack on `c` input channels, `(out channels, kernel)`
+    /// per layer.
+    fn stack_vars(c: usize, stack: &[(usize, usize)], rng: &mut ChaCha8Rng) -> Vec<(Var, Var)> {
+        let dev = &Device::Cpu;
+        let mut ci = c;
+        stack
+            .iter()
+            .map(|&(o, k)| {
+                let w =
+                    Tensor::from_vec(rand_vec(o * ci * k * k, rng), (o, ci, k, k), dev).unwrap();
+                let b = Tensor::from_vec(rand_vec(o, rng), o, dev).unwrap();
+                ci = o;
+                (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap())
+            })
+            .collect()
+    }
+
+    /// The stack's layers at strides 4, 2, 1 (the encoders').
+    fn stack_layers(vars: &[(Var, Var)]) -> Vec<(&Tensor, &Tensor, ConvSpec)> {
+        let specs = [ConvSpec::new(4), ConvSpec::new(2), ConvSpec::new(1)];
+        vars.iter()
+            .zip(specs)
+            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), s))
+            .collect()
+    }
+
     fn stack_on_u8_views(masked: bool, stack: &[(usize, usize)]) {
         let dev = &Device::Cpu;
         let bits = |t: &Tensor| -> Vec<u32> {
@@ -2808,21 +2810,8 @@ mod tests {
             (0..len).map(|_| rng.random_range(0..=255u8)).collect()
         };
         let images = Tensor::from_vec(data, (n, views, groups, c, h, h), dev).unwrap();
-        let mut vars = Vec::new();
-        let mut ci = c;
-        for &(o, k) in stack {
-            let w =
-                Tensor::from_vec(rand_vec(o * ci * k * k, &mut rng), (o, ci, k, k), dev).unwrap();
-            let b = Tensor::from_vec(rand_vec(o, &mut rng), o, dev).unwrap();
-            vars.push((Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()));
-            ci = o;
-        }
-        let specs = [ConvSpec::new(4), ConvSpec::new(2), ConvSpec::new(1)];
-        let layers: Vec<(&Tensor, &Tensor, ConvSpec)> = vars
-            .iter()
-            .zip(&specs)
-            .map(|((w, b), s)| (w.as_tensor(), b.as_tensor(), *s))
-            .collect();
+        let vars = stack_vars(c, stack, &mut rng);
+        let layers = stack_layers(&vars);
         for portable in [false, true] {
             set_force_portable(portable);
             for view in 0..views {
@@ -2946,7 +2935,7 @@ mod tests {
                 core::hint::black_box(plan.forward_src(src, &w, &b, true));
             });
             let tw = time(&mut || {
-                core::hint::black_box(plan.backward_src(src, &w, &gm, false, None));
+                core::hint::black_box(plan.backward_skipping(src, &w, &gm, false, None, None));
             });
             let td = if nhwc {
                 time(&mut || {
