@@ -789,7 +789,7 @@ impl RowsPolicy {
             let mut lp_arm = 0.0f32;
             for (((x, m), s), ls) in arm[row.clone()]
                 .iter()
-                .zip(&mean[row])
+                .zip(&mean[row.clone()])
                 .zip(&std)
                 .zip(&self.log_std)
             {
@@ -799,7 +799,7 @@ impl RowsPolicy {
             let l = logit[r];
             let softplus = l.max(0.0) + ((-l.abs()).exp() + 1.0).ln();
             logprob.push(lp_arm + (bits[r] * l - softplus));
-            action.extend_from_slice(&arm[r * ARM_DIM..(r + 1) * ARM_DIM]);
+            action.extend_from_slice(&arm[row]);
             action.push(bits[r]);
         }
         Ok(SampledRows {

@@ -190,14 +190,14 @@ unsafe fn uniform4_avx2(img: &[u8], at: usize, w: usize) -> u32 {
 }
 
 /// The taps of a layer that are 0 in every window of one label (see [`Plan::zero_taps`]).
-struct ZeroTaps {
+struct ZeroTaps<'a> {
     label: u64,
     /// Per tap, in the packed weight's order.
     zero: Vec<bool>,
     /// The output channels not 0 in the label's windows, when some are (a ReLU follows).
     live_out: Option<Vec<usize>>,
     /// The layer's window labels.
-    labels: Vec<u64>,
+    labels: &'a [u64],
 }
 
 /// The label of a window not known to equal any other (see [`Plan::row_labels`]).
@@ -1090,19 +1090,10 @@ impl Plan {
                 epi,
                 self.fast,
             );
-            match self.fast {
-                Some(_) => {
-                    let out = out_b.as_uninit();
-                    for &(r, rep) in &dups {
-                        out.copy_within(rows_out[rep]..rows_out[rep] + o, rows_out[r]);
-                    }
-                }
-                None => {
-                    let out = out_b.as_slice();
-                    for &(r, rep) in &dups {
-                        out.copy_within(rows_out[rep]..rows_out[rep] + o, rows_out[r]);
-                    }
-                }
+            // Initialised or not, the rows copied from were stored by the tiles above.
+            let out = out_b.as_uninit();
+            for &(r, rep) in &dups {
+                out.copy_within(rows_out[rep]..rows_out[rep] + o, rows_out[r]);
             }
         };
         let mut labels = vec![NO_LABEL; if labelled { g.n * p } else { 0 }];
@@ -1165,23 +1156,17 @@ impl Plan {
         let g = &self.g;
         let p = g.p();
         match (self.input, x, labels_in) {
+            #[cfg(target_arch = "x86_64")]
             (ActLayout::Nchw, Src::U8 { .. }, _)
                 if g.kw == 4
                     && g.kh == 4
                     && g.stride == 4
                     && g.w == 4 * g.ow
-                    && g.ow.is_multiple_of(2) =>
+                    && g.w.is_multiple_of(32)
+                    && std::arch::is_x86_feature_detected!("avx2") =>
             {
-                // The compact encoder's first layer: two windows' rows at a time, as one u64
-                // against their first bytes spread over each window's four.
+                // The compact encoder's first layer: eight windows' rows at a time.
                 let plane = g.h * g.w;
-                let word = |img: &[u8], at: usize| -> u64 {
-                    let mut b = [0u8; 8];
-                    b.copy_from_slice(&img[at..at + 8]);
-                    u64::from_le_bytes(b)
-                };
-                #[cfg(target_arch = "x86_64")]
-                let avx2 = g.w.is_multiple_of(32) && std::arch::is_x86_feature_detected!("avx2");
                 for (i, lab) in out.chunks_exact_mut(p).enumerate().take(nb) {
                     let Image::U8(img, _) = x.image(i0 + i, g.img()) else {
                         lab.fill(NO_LABEL);
@@ -1191,40 +1176,17 @@ impl Plan {
                     for ci in 0..g.c {
                         for oy in 0..g.oh {
                             let base = ci * plane + oy * 4 * g.w;
-                            #[cfg(target_arch = "x86_64")]
-                            if avx2 {
-                                for q in 0..g.w / 32 {
-                                    let at = base + 32 * q;
-                                    // SAFETY: checked just above: the CPU has AVX2.
-                                    let m = unsafe { uniform4_avx2(img, at, g.w) };
-                                    for j in 0..8 {
-                                        let l = &mut lab[oy * g.ow + 8 * q + j];
-                                        if *l == NO_LABEL {
-                                            continue;
-                                        }
-                                        *l = if (m >> (4 * j)) & 0xF == 0xF {
-                                            *l | u64::from(img[at + 4 * j]) << (8 * ci)
-                                        } else {
-                                            NO_LABEL
-                                        };
-                                    }
-                                }
-                                continue;
-                            }
-                            for j in 0..g.ow / 2 {
-                                let first = word(img, base + 8 * j);
-                                let spread = (first & 0x0000_00FF_0000_00FF) * 0x0101_0101;
-                                let mut diff = first ^ spread;
-                                for ky in 1..4 {
-                                    diff |= word(img, base + ky * g.w + 8 * j) ^ spread;
-                                }
-                                for (half, shift) in [(0, 0u32), (1, 32)] {
-                                    let l = &mut lab[oy * g.ow + 2 * j + half];
+                            for q in 0..g.w / 32 {
+                                let at = base + 32 * q;
+                                // SAFETY: the arm's guard checked that the CPU has AVX2.
+                                let m = unsafe { uniform4_avx2(img, at, g.w) };
+                                for j in 0..8 {
+                                    let l = &mut lab[oy * g.ow + 8 * q + j];
                                     if *l == NO_LABEL {
                                         continue;
                                     }
-                                    *l = if (diff >> shift) & 0xFFFF_FFFF == 0 {
-                                        *l | ((first >> shift) & 0xFF) << (8 * ci)
+                                    *l = if (m >> (4 * j)) & 0xF == 0xF {
+                                        *l | u64::from(img[at + 4 * j]) << (8 * ci)
                                     } else {
                                         NO_LABEL
                                     };
@@ -1299,13 +1261,13 @@ impl Plan {
     ///
     /// With `y_out` (this layer's output, when a ReLU follows it) also the output channels
     /// that are live in that label's windows: the others' gradient is 0 there.
-    fn zero_taps(
+    fn zero_taps<'a>(
         &self,
         x: Src<'_>,
-        labels: &[u64],
+        labels: &'a [u64],
         prev: Option<(&[f32], Option<&[u64]>)>,
         y_out: Option<&[f32]>,
-    ) -> Option<ZeroTaps> {
+    ) -> Option<ZeroTaps<'a>> {
         let g = &self.g;
         // More than one vector group would chunk each group's steps differently (see
         // `group`); the encoders' layers have at most four vectors.
@@ -1351,11 +1313,11 @@ impl Plan {
                 ActLayout::Nhwc => zero_channel[t % g.c],
             })
             .collect();
-        (zero.iter().any(|&z| z) || live_out.is_some()).then(|| ZeroTaps {
+        (zero.iter().any(|&z| z) || live_out.is_some()).then_some(ZeroTaps {
             label,
             zero,
             live_out,
-            labels: labels.to_vec(),
+            labels,
         })
     }
 
@@ -1373,7 +1335,7 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
         dx_mask: Option<&[f32]>,
-        zeros: Option<&ZeroTaps>,
+        zeros: Option<&ZeroTaps<'_>>,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
@@ -1493,42 +1455,30 @@ impl Plan {
                 // One kernel row of taps (KW·C contiguous floats in NHWC) at a time.
                 let span = g.kw * g.c;
                 let rows_a: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
-                // Runs of rows in row order, each with its steps and weight rows: tiles of
-                // the label's windows take only the live channels (the others' gradient is
-                // 0 there, so their products are ±0). Each input still receives its windows'
-                // sums in row order, kernel row by kernel row, so dx is the same bit for bit.
-                let full = (0..nb * p, &chan_steps[..], &wq[..]);
-                let runs: Vec<(core::ops::Range<usize>, &[usize], &[f32])> = match (
-                    zeros
-                        .filter(|_| matches!(self.fast, Some(Simd::Avx2(_))))
-                        .and_then(|z| z.live_out.as_ref().map(|l| (z, l))),
-                    &live_w,
-                ) {
-                    (Some((z, live)), Some(lw)) => {
-                        let lab = &z.labels[i0 * p..(i0 + nb) * p];
-                        let mut runs: Vec<(core::ops::Range<usize>, &[usize], &[f32])> = Vec::new();
-                        for t0 in (0..nb * p).step_by(AVX2_ROWS) {
-                            let t1 = (t0 + AVX2_ROWS).min(nb * p);
-                            let shared = lab[t0..t1].iter().all(|&l| l == z.label);
-                            match runs.last_mut() {
-                                Some((r, st, _))
-                                    if (st.len() == live.len() && shared && st.len() < o)
-                                        || (st.len() == o && !shared) =>
-                                {
-                                    r.end = t1
-                                }
-                                _ if shared => runs.push((t0..t1, &live[..], &lw[..])),
-                                _ => runs.push((t0..t1, &chan_steps[..], &wq[..])),
-                            }
+                // Runs of rows in row order, `true` for tiles of the label's windows, which
+                // take only the live channels (the others' gradient is 0 there, so their
+                // products are ±0). Each input still receives its windows' sums in the same
+                // order, so dx is the same bit for bit. `None`: every row takes every channel.
+                let live = zeros
+                    .filter(|_| matches!(self.fast, Some(Simd::Avx2(_))))
+                    .and_then(|z| Some((z, z.live_out.as_deref()?, live_w.as_deref()?)));
+                let runs: Option<Vec<(core::ops::Range<usize>, bool)>> = live.map(|(z, _, _)| {
+                    let lab = &z.labels[i0 * p..(i0 + nb) * p];
+                    let mut runs: Vec<(core::ops::Range<usize>, bool)> = Vec::new();
+                    for t0 in (0..nb * p).step_by(AVX2_ROWS) {
+                        let t1 = (t0 + AVX2_ROWS).min(nb * p);
+                        let shared = lab[t0..t1].iter().all(|&l| l == z.label);
+                        match runs.last_mut() {
+                            Some((r, s)) if *s == shared => r.end = t1,
+                            _ => runs.push((t0..t1, shared)),
                         }
-                        runs
                     }
-                    _ => vec![full],
-                };
+                    runs
+                });
                 let mut out = OutBuf::init(dxb);
                 for ky in 0..g.kh {
                     let rows_out: Vec<usize> = corners.iter().map(|c| c + ky * g.w * g.c).collect();
-                    if runs.len() == 1 && runs[0].1.len() == o {
+                    let (Some(runs), Some((_, live, lw))) = (&runs, live) else {
                         tiles(
                             gb,
                             &rows_a,
@@ -1542,13 +1492,18 @@ impl Plan {
                             self.fast,
                         );
                         continue;
-                    }
+                    };
                     // The AVX2 kernel adds onto the inputs vector by vector, each over all
                     // rows in order (an input is one vector's column in one window and
                     // another's in the next): the runs go inside that loop.
                     for v in 0..span / LANES {
                         let rows_v: Vec<usize> = rows_out.iter().map(|r| r + v * LANES).collect();
-                        for (r, steps, wr) in &runs {
+                        for (r, shared) in runs {
+                            let (steps, wr) = if *shared {
+                                (live, lw)
+                            } else {
+                                (&chan_steps[..], &wq[..])
+                            };
                             // No live channel: the tiles would add +0, which changes nothing.
                             if steps.is_empty() {
                                 continue;
