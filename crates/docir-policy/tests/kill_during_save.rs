@@ -82,19 +82,27 @@ fn a_save_loop_killed_at_random_moments_always_loads() {
             .spawn()
             .unwrap();
         let stdout = child.stdout.take().unwrap();
+        let (first_tx, first_rx) = std::sync::mpsc::channel();
         let reader = std::thread::spawn(move || {
-            BufReader::new(stdout)
-                .lines()
-                .map_while(Result::ok)
-                // libtest's "test save_loop_child ... " may prefix the first line.
-                .filter_map(|l| {
-                    let (_, n) = l.split_once("saved ")?;
-                    n.trim().parse::<u64>().ok()
-                })
-                .last()
+            let mut last = None;
+            // libtest's "test save_loop_child ... " may prefix the first line.
+            for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(n) = l
+                    .split_once("saved ")
+                    .and_then(|(_, n)| n.trim().parse().ok())
+                {
+                    if last.is_none() {
+                        let _ = first_tx.send(());
+                    }
+                    last = Some(n);
+                }
+            }
+            last
         });
-        // Wait for a few saves, then kill at a moment that drifts across a save's length.
-        std::thread::sleep(Duration::from_millis(150 + (trial * 37) % 200));
+        // The child's first save of this trial (on a loaded machine starting it can take
+        // longer than the kill's delay), then a moment that drifts across a save's length.
+        let _ = first_rx.recv_timeout(Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(50 + (trial * 37) % 200));
         child.kill().unwrap();
         child.wait().unwrap();
         let reported = reader.join().unwrap().or(committed);

@@ -189,15 +189,14 @@ unsafe fn uniform4_avx2(img: &[u8], at: usize, w: usize) -> u32 {
     }
 }
 
-/// The taps of a layer that are 0 in every window of one label (see [`Plan::zero_taps`]).
-struct ZeroTaps<'a> {
-    label: u64,
-    /// Per tap, in the packed weight's order.
-    zero: Vec<bool>,
-    /// The output channels not 0 in the label's windows, when some are (a ReLU follows).
-    live_out: Option<Vec<usize>>,
+/// A layer's window labels from the forward, for its backward (see [`Plan::shared`]).
+struct Shared<'a> {
     /// The layer's window labels.
     labels: &'a [u64],
+    /// The most common label (the fill's, in masked images).
+    label: u64,
+    /// The output channels not 0 in that label's windows, when some are (a ReLU follows).
+    live_out: Option<Vec<usize>>,
 }
 
 /// The label of a window not known to equal any other (see [`Plan::row_labels`]).
@@ -1254,27 +1253,12 @@ impl Plan {
         self.backward_skipping(Src::F32(x), w, gm, input_grad, None, None)
     }
 
-    /// For the weight gradient: the taps that are 0 in every window of the most common
-    /// label (`labels`: this layer's window labels from the forward), or `None` when no
-    /// tap is. The images' label holds the bytes themselves; a channels-last input's value
-    /// is read at a position of that label in `prev` (the input and its labels).
-    ///
-    /// With `y_out` (this layer's output, when a ReLU follows it) also the output channels
-    /// that are live in that label's windows: the others' gradient is 0 there.
-    fn zero_taps<'a>(
-        &self,
-        x: Src<'_>,
-        labels: &'a [u64],
-        prev: Option<(&[f32], Option<&[u64]>)>,
-        y_out: Option<&[f32]>,
-    ) -> Option<ZeroTaps<'a>> {
+    /// The labels of this layer's windows (`labels`, from the forward) for its backward,
+    /// with the most common label and, given `y_out` (this layer's output, when a ReLU
+    /// follows it), the output channels that are live in that label's windows: the others'
+    /// gradient is 0 there. `None` when no window is labelled.
+    fn shared<'a>(&self, labels: &'a [u64], y_out: Option<&[f32]>) -> Option<Shared<'a>> {
         let g = &self.g;
-        // More than one vector group would chunk each group's steps differently (see
-        // `group`); the encoders' layers have at most four vectors.
-        if g.o / LANES > 4 {
-            return None;
-        }
-        // The most common label (the fill's, in masked images).
         let mut counts: Vec<(u64, usize)> = Vec::new();
         for &l in labels.iter().filter(|&&l| l != NO_LABEL) {
             match counts.iter().position(|(k, _)| *k == l) {
@@ -1284,50 +1268,30 @@ impl Plan {
             }
         }
         let (label, _) = counts.into_iter().max_by_key(|&(_, n)| n)?;
-        let zero_channel: Vec<bool> = match (self.input, x, prev) {
-            (ActLayout::Nchw, Src::U8 { .. }, _) => {
-                (0..g.c).map(|ci| (label >> (8 * ci)) & 0xFF == 0).collect()
-            }
-            (ActLayout::Nhwc, _, Some((y, Some(lin)))) => {
-                match lin.iter().position(|&l| l == label) {
-                    Some(at) => y
-                        .get(at * g.c..(at + 1) * g.c)?
-                        .iter()
-                        .map(|&v| v == 0.0)
-                        .collect(),
-                    None => vec![false; g.c],
-                }
-            }
-            _ => vec![false; g.c],
-        };
         let live_out: Option<Vec<usize>> = y_out.and_then(|y| {
             let at = labels.iter().position(|&l| l == label)?;
             let row = y.get(at * g.o..(at + 1) * g.o)?;
             let live: Vec<usize> = (0..g.o).filter(|&oc| row[oc] > 0.0).collect();
             (live.len() < g.o).then_some(live)
         });
-        let per = g.kh * g.kw;
-        let zero: Vec<bool> = (0..g.k())
-            .map(|t| match self.input {
-                ActLayout::Nchw => zero_channel[t / per],
-                ActLayout::Nhwc => zero_channel[t % g.c],
-            })
-            .collect();
-        (zero.iter().any(|&z| z) || live_out.is_some()).then_some(ZeroTaps {
-            label,
-            zero,
-            live_out,
+        Some(Shared {
             labels,
+            label,
+            live_out,
         })
     }
 
     /// [`Plan::backward`] on any source. With `dx_mask`, the input gradient is zeroed where
     /// `dx_mask` (the previous layer's ReLU output, the input) is not positive, block by
-    /// block while the block is in cache (the same values as masking afterwards). With
-    /// `zeros`, the products that are ±0 in the windows of `zeros.label` are left out (a sum
-    /// that starts at +0 is unchanged by adding ±0, so the gradients are the same bit for
-    /// bit): the weight gradient's zero taps, in the same step chunks, and on AVX2 the input
-    /// gradient's dead output channels.
+    /// block while the block is in cache (the same values as masking afterwards).
+    ///
+    /// With `shared` (the forward's window labels), windows of one label, which hold the
+    /// same values, enter the weight gradient once: a label's window times the sum of its
+    /// windows' output gradients (the same products, summed in another order, so the
+    /// gradient differs from the unshared one by float rounding; it is still the same for
+    /// the same inputs on any thread count). On AVX2 the input gradient also leaves out the
+    /// products that are ±0 in the most common label's windows, its dead output channels (a
+    /// sum that starts at +0 is unchanged by adding ±0: the same input gradient bit for bit).
     fn backward_skipping(
         &self,
         x: Src<'_>,
@@ -1335,7 +1299,7 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
         dx_mask: Option<&[f32]>,
-        zeros: Option<&ZeroTaps<'_>>,
+        zeros: Option<&Shared<'_>>,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
@@ -1368,31 +1332,46 @@ impl Plan {
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
-            // The taps split by whether they are 0 in the label's windows.
-            let split = zeros.filter(|z| z.zero.iter().any(|&t| t)).map(|z| {
-                let pick = |want: bool| -> (Vec<usize>, Vec<usize>) {
-                    (0..k)
-                        .filter(|&t| z.zero[t] == want)
-                        .map(|t| (self.taps[t], dw_rows[t]))
-                        .unzip()
-                };
-                (
-                    pick(false),
-                    pick(true),
-                    &z.labels[i0 * p..(i0 + nb) * p],
-                    z.label,
-                )
-            });
+            // The block's labels with two windows or more (a representative window and the
+            // sum of their gradients each); the other windows go through the tiles.
+            let mut sums: Vec<(u64, usize, Vec<f32>)> = Vec::new();
+            let mut kept: Vec<usize> = Vec::new();
+            if let Some(z) = zeros {
+                let lab = &z.labels[i0 * p..(i0 + nb) * p];
+                let mut counts: Vec<(u64, usize, usize)> = Vec::new();
+                for (r, &l) in lab.iter().enumerate().filter(|(_, &l)| l != NO_LABEL) {
+                    match counts.iter().position(|c| c.0 == l) {
+                        Some(i) => counts[i].2 += 1,
+                        None if counts.len() < MAX_LABELS => counts.push((l, r, 1)),
+                        None => {}
+                    }
+                }
+                counts.retain(|c| c.2 >= 2);
+                sums = counts
+                    .iter()
+                    .map(|&(l, r, _)| (l, r, vec![0f32; o]))
+                    .collect();
+                if !sums.is_empty() {
+                    for (r, &l) in lab.iter().enumerate() {
+                        match sums.iter_mut().find(|s| s.0 == l) {
+                            Some((_, _, sum)) => {
+                                let row = &gb[r * o..(r + 1) * o];
+                                sum.iter_mut().zip(row).for_each(|(s, v)| *s += v);
+                            }
+                            None => kept.push(r),
+                        }
+                    }
+                }
+            }
             // Every tile of taps streams the positions' inputs and gradients: a few hundred
             // positions at a time keep both in L2.
-            for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
-                let p0 = pi * DW_POSITIONS;
-                let Some(((taps_nz, rows_nz), (taps_z, rows_z), lab, label)) = &split else {
+            if sums.is_empty() {
+                for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
                     tiles(
                         xb,
                         &self.taps,
                         cs,
-                        &gb[p0 * o..],
+                        &gb[pi * DW_POSITIONS * o..],
                         o,
                         o / LANES,
                         &mut OutBuf::init(&mut dwp),
@@ -1400,49 +1379,37 @@ impl Plan {
                         acc_epi,
                         self.fast,
                     );
-                    continue;
-                };
-                tiles(
-                    xb,
-                    taps_nz,
-                    cs,
-                    &gb[p0 * o..],
-                    o,
-                    o / LANES,
-                    &mut OutBuf::init(&mut dwp),
-                    rows_nz,
-                    acc_epi,
-                    self.fast,
-                );
-                // The zero taps over the chunk's other windows, their gradients gathered, in
-                // the steps' chunks of `group` (one partial sum each, added in order): a
-                // chunk's sum without its ±0 terms is the same, an empty one added nothing.
-                let kc = (4096 / o).max(1);
-                for c0 in (0..cs.len()).step_by(kc) {
-                    let keep: Vec<usize> = (c0..(c0 + kc).min(cs.len()))
-                        .filter(|&j| lab[p0 + j] != *label)
-                        .collect();
-                    if keep.is_empty() {
-                        continue;
+                }
+            } else {
+                let mut gk = Vec::with_capacity(DW_POSITIONS.min(kept.len()) * o);
+                for rows in kept.chunks(DW_POSITIONS) {
+                    let cs: Vec<usize> = rows.iter().map(|&r| corners[r]).collect();
+                    gk.clear();
+                    for &r in rows {
+                        gk.extend_from_slice(&gb[r * o..(r + 1) * o]);
                     }
-                    let cs_k: Vec<usize> = keep.iter().map(|&j| cs[j]).collect();
-                    let mut gk = Vec::with_capacity(keep.len() * o);
-                    for &j in &keep {
-                        gk.extend_from_slice(&gb[(p0 + j) * o..(p0 + j + 1) * o]);
-                    }
-                    let mut out = OutBuf::init(&mut dwp);
                     tiles(
                         xb,
-                        taps_z,
-                        &cs_k,
+                        &self.taps,
+                        &cs,
                         &gk,
                         o,
                         o / LANES,
-                        &mut out,
-                        rows_z,
+                        &mut OutBuf::init(&mut dwp),
+                        &dw_rows,
                         acc_epi,
                         self.fast,
                     );
+                }
+                for (_, r, sum) in &sums {
+                    let corner = corners[*r];
+                    for (t, &tap) in self.taps.iter().enumerate() {
+                        let xv = xb[corner + tap];
+                        if xv != 0.0 {
+                            let row = &mut dwp[t * o..(t + 1) * o];
+                            row.iter_mut().zip(sum).for_each(|(d, s)| *d += xv * s);
+                        }
+                    }
                 }
             }
             let mut db = vec![0f32; o];
@@ -2162,9 +2129,8 @@ impl CustomOp3 for ConvStack {
             let mask = (l > 0 && self.relu[l - 1]).then(|| saved[l - 1].as_slice());
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
             let zeros = labels.get(l).and_then(Option::as_deref).and_then(|lab| {
-                let prev = (l > 0).then(|| (&saved[l - 1][..], labels[l - 1].as_deref()));
                 let y_out = if l < last { &saved[l][..] } else { y_last };
-                self.plans[l].zero_taps(input, lab, prev, self.relu[l].then_some(y_out))
+                self.plans[l].shared(lab, self.relu[l].then_some(y_out))
             });
             let (dx, dwl, dbl) =
                 self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, zeros.as_ref());
@@ -2581,7 +2547,7 @@ mod tests {
     }
 
     #[test]
-    fn a_stack_on_u8_views_is_the_stack_on_their_f32_images_bit_for_bit() {
+    fn a_stack_on_u8_views_is_the_stack_on_their_f32_images() {
         // Random images, and masked ones: mostly the fill (white, mask 0) with a few
         // objects, one of them a single colour, and a group that is fill alone, so the
         // forward's shared windows (`Plan::row_labels`) are taken at every layer.
@@ -2783,6 +2749,23 @@ mod tests {
                 let x = crate::obs::view_images_f32(&images, view).unwrap();
                 let theirs = run(conv_stack_nhwc(&x, &layers).unwrap());
                 for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                    // Tensors 1, 3, 5 are the weight gradients: a shared window's products
+                    // are summed in another order (see `Plan::backward_skipping`).
+                    if masked && i % 2 == 1 {
+                        let f = |v: &[u32]| v.iter().map(|&u| f32::from_bits(u)).collect();
+                        let (a, b): (Vec<f32>, Vec<f32>) = (f(a), f(b));
+                        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                        let err = a
+                            .iter()
+                            .zip(&b)
+                            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                        assert!(
+                            err <= 1e-5 * scale,
+                            "view {view}, portable {portable}: weight gradient {i} off by \
+                             {err} (largest {scale})"
+                        );
+                        continue;
+                    }
                     assert!(
                         a == b,
                         "masked {masked}, view {view}, portable {portable}: tensor {i} differs"
