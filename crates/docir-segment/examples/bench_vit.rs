@@ -427,7 +427,22 @@ fn backward(a: &Args) -> Result<()> {
     Ok(())
 }
 
+/// glibc keeps freed blocks, as `segment finetune` has it (`docir_policy::tune_allocator`,
+/// which this crate cannot depend on): a training step makes its large buffers afresh, and
+/// without this each one is unmapped on free and faulted in again (0.3 against 0.5–1.2 s of
+/// system time in a `--backward 2 --sizes 112` run).
+#[allow(unsafe_code)]
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters and takes plain integers.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> Result<()> {
+    tune_allocator();
     let a = parse()?;
     if a.both_views {
         return both_views(&a);
