@@ -189,15 +189,20 @@ unsafe fn uniform4_avx2(img: &[u8], at: usize, w: usize) -> u32 {
     }
 }
 
-/// A layer's window labels from the forward, for its backward (see [`Plan::shared`]).
-struct Shared<'a> {
-    /// The layer's window labels.
-    labels: &'a [u64],
-    /// The most common label (the fill's, in masked images).
-    label: u64,
-    /// The output channels not 0 in that label's windows, when some are (a ReLU follows).
-    live_out: Option<Vec<usize>>,
+/// A layer's rows in the shared labels' slots, for its backward (see [`ConvStack`]'s).
+struct SharedRows<'a> {
+    /// Per row (window), its slot, or [`NO_SLOT`].
+    slot: &'a [u8],
+    /// Per slot, one of its rows (`usize::MAX`: none in this layer).
+    reps: &'a [usize],
+    /// Per slot, the output gradient summed over its rows (`o` floats each).
+    sums: &'a [f32],
 }
+
+/// A row in no shared slot.
+const NO_SLOT: u8 = u8::MAX;
+/// Labels shared in a stack's backward (the most common ones of its first layer).
+const MAX_SHARED: usize = 64;
 
 /// The label of a window not known to equal any other (see [`Plan::row_labels`]).
 const NO_LABEL: u64 = u64::MAX;
@@ -845,6 +850,25 @@ fn tile_rows_pass<const R: usize, const V: usize>(
     }
 }
 
+/// The labels a stack's backward shares (see [`SharedRows`]): its first layer's with two
+/// windows or more, the most common first (ties by value), at most [`MAX_SHARED`].
+fn shared_labels(labels: &[u64]) -> Vec<u64> {
+    let mut counts: std::collections::HashMap<u64, usize> = std::collections::HashMap::new();
+    // Counted run by run (the fill's windows come in long runs).
+    for run in labels.chunk_by(|a, b| a == b) {
+        if run[0] != NO_LABEL {
+            *counts.entry(run[0]).or_default() += run.len();
+        }
+    }
+    let mut by_count: Vec<(u64, usize)> = counts.into_iter().filter(|&(_, n)| n >= 2).collect();
+    by_count.sort_unstable_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    by_count
+        .into_iter()
+        .take(MAX_SHARED)
+        .map(|(l, _)| l)
+        .collect()
+}
+
 /// Sizes of a channels-last convolution and the offset tables of its windows.
 #[derive(Clone, Debug)]
 struct Plan {
@@ -1253,45 +1277,17 @@ impl Plan {
         self.backward_skipping(Src::F32(x), w, gm, input_grad, None, None)
     }
 
-    /// The labels of this layer's windows (`labels`, from the forward) for its backward,
-    /// with the most common label and, given `y_out` (this layer's output, when a ReLU
-    /// follows it), the output channels that are live in that label's windows: the others'
-    /// gradient is 0 there. `None` when no window is labelled.
-    fn shared<'a>(&self, labels: &'a [u64], y_out: Option<&[f32]>) -> Option<Shared<'a>> {
-        let g = &self.g;
-        let mut counts: Vec<(u64, usize)> = Vec::new();
-        for &l in labels.iter().filter(|&&l| l != NO_LABEL) {
-            match counts.iter().position(|(k, _)| *k == l) {
-                Some(i) => counts[i].1 += 1,
-                None if counts.len() < MAX_LABELS => counts.push((l, 1)),
-                None => {}
-            }
-        }
-        let (label, _) = counts.into_iter().max_by_key(|&(_, n)| n)?;
-        let live_out: Option<Vec<usize>> = y_out.and_then(|y| {
-            let at = labels.iter().position(|&l| l == label)?;
-            let row = y.get(at * g.o..(at + 1) * g.o)?;
-            let live: Vec<usize> = (0..g.o).filter(|&oc| row[oc] > 0.0).collect();
-            (live.len() < g.o).then_some(live)
-        });
-        Some(Shared {
-            labels,
-            label,
-            live_out,
-        })
-    }
-
     /// [`Plan::backward`] on any source. With `dx_mask`, the input gradient is zeroed where
     /// `dx_mask` (the previous layer's ReLU output, the input) is not positive, block by
     /// block while the block is in cache (the same values as masking afterwards).
     ///
-    /// With `shared` (the forward's window labels), windows of one label, which hold the
-    /// same values, enter the weight gradient once: a label's window times the sum of its
-    /// windows' output gradients (the same products, summed in another order, so the
-    /// gradient differs from the unshared one by float rounding; it is still the same for
-    /// the same inputs on any thread count). On AVX2 the input gradient also leaves out the
-    /// products that are ±0 in the most common label's windows, its dead output channels (a
-    /// sum that starts at +0 is unchanged by adding ±0: the same input gradient bit for bit).
+    /// With `shared`, the rows (windows) in a shared label's slot are left out: their output
+    /// gradients are not read (`shared.sums` has each slot's sum), the weight gradient gets
+    /// the slot's window times that sum once and the bias gradient the sum, and the input
+    /// gradient skips them (the caller adds their part to the slot's sum one layer down: see
+    /// [`ConvStack`]'s backward). The same products summed in another order: the gradients
+    /// differ from the unshared ones by float rounding, and are still the same for the same
+    /// inputs on any thread count.
     fn backward_skipping(
         &self,
         x: Src<'_>,
@@ -1299,7 +1295,7 @@ impl Plan {
         gm: &[f32],
         input_grad: bool,
         dx_mask: Option<&[f32]>,
-        zeros: Option<&Shared<'_>>,
+        shared: Option<&SharedRows<'_>>,
     ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
         let g = &self.g;
         let (o, p, k) = (g.o, g.p(), g.k());
@@ -1314,15 +1310,6 @@ impl Plan {
             relu: false,
             accumulate: true,
         };
-        // The packed weight's rows of the live channels (see the input gradient below).
-        let live_w: Option<Vec<f32>> = match (zeros.and_then(|z| z.live_out.as_ref()), &wq) {
-            (Some(live), Some(wq)) => Some(
-                live.iter()
-                    .flat_map(|&oc| wq[oc * k..(oc + 1) * k].iter().copied())
-                    .collect(),
-            ),
-            _ => None,
-        };
         // Per-block partial sums of dWp [K, O] and db, reduced below.
         let work = |bi: usize, dxb: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
             let i0 = bi * bsz;
@@ -1332,163 +1319,85 @@ impl Plan {
             let gb = &gm[i0 * p * o..(i0 + nb) * p * o];
             let corners = self.corners_of(nb);
             let mut dwp = vec![0f32; k * o];
-            // The block's labels with two windows or more (a representative window and the
-            // sum of their gradients each); the other windows go through the tiles.
-            let mut sums: Vec<(u64, usize, Vec<f32>)> = Vec::new();
-            let mut kept: Vec<usize> = Vec::new();
-            if let Some(z) = zeros {
-                let lab = &z.labels[i0 * p..(i0 + nb) * p];
-                let mut counts: Vec<(u64, usize, usize)> = Vec::new();
-                for (r, &l) in lab.iter().enumerate().filter(|(_, &l)| l != NO_LABEL) {
-                    match counts.iter().position(|c| c.0 == l) {
-                        Some(i) => counts[i].2 += 1,
-                        None if counts.len() < MAX_LABELS => counts.push((l, r, 1)),
-                        None => {}
-                    }
-                }
-                counts.retain(|c| c.2 >= 2);
-                sums = counts
-                    .iter()
-                    .map(|&(l, r, _)| (l, r, vec![0f32; o]))
-                    .collect();
-                if !sums.is_empty() {
-                    for (r, &l) in lab.iter().enumerate() {
-                        match sums.iter_mut().find(|s| s.0 == l) {
-                            Some((_, _, sum)) => {
-                                let row = &gb[r * o..(r + 1) * o];
-                                sum.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-                            }
-                            None => kept.push(r),
-                        }
-                    }
-                }
-            }
+            let mut db = vec![0f32; o];
+            // The rows outside the shared slots (all rows without `shared`).
+            let kept: Option<Vec<usize>> = shared.map(|s| {
+                let slot = &s.slot[i0 * p..(i0 + nb) * p];
+                (0..nb * p).filter(|&r| slot[r] == NO_SLOT).collect()
+            });
             // Every tile of taps streams the positions' inputs and gradients: a few hundred
             // positions at a time keep both in L2.
-            if sums.is_empty() {
-                for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
-                    tiles(
-                        xb,
-                        &self.taps,
-                        cs,
-                        &gb[pi * DW_POSITIONS * o..],
-                        o,
-                        o / LANES,
-                        &mut OutBuf::init(&mut dwp),
-                        &dw_rows,
-                        acc_epi,
-                        self.fast,
-                    );
-                }
-            } else {
-                let mut gk = Vec::with_capacity(DW_POSITIONS.min(kept.len()) * o);
-                for rows in kept.chunks(DW_POSITIONS) {
-                    let cs: Vec<usize> = rows.iter().map(|&r| corners[r]).collect();
-                    gk.clear();
-                    for &r in rows {
-                        gk.extend_from_slice(&gb[r * o..(r + 1) * o]);
+            match &kept {
+                None => {
+                    for (pi, cs) in corners.chunks(DW_POSITIONS).enumerate() {
+                        tiles(
+                            xb,
+                            &self.taps,
+                            cs,
+                            &gb[pi * DW_POSITIONS * o..],
+                            o,
+                            o / LANES,
+                            &mut OutBuf::init(&mut dwp),
+                            &dw_rows,
+                            acc_epi,
+                            self.fast,
+                        );
                     }
-                    tiles(
-                        xb,
-                        &self.taps,
-                        &cs,
-                        &gk,
-                        o,
-                        o / LANES,
-                        &mut OutBuf::init(&mut dwp),
-                        &dw_rows,
-                        acc_epi,
-                        self.fast,
-                    );
+                    for row in gb.chunks_exact(o) {
+                        db.iter_mut().zip(row).for_each(|(d, v)| *d += v);
+                    }
                 }
-                for (_, r, sum) in &sums {
-                    let corner = corners[*r];
-                    for (t, &tap) in self.taps.iter().enumerate() {
-                        let xv = xb[corner + tap];
-                        if xv != 0.0 {
-                            let row = &mut dwp[t * o..(t + 1) * o];
-                            row.iter_mut().zip(sum).for_each(|(d, s)| *d += xv * s);
+                Some(kept) => {
+                    let mut gk = Vec::with_capacity(DW_POSITIONS.min(kept.len()) * o);
+                    for rows in kept.chunks(DW_POSITIONS) {
+                        let cs: Vec<usize> = rows.iter().map(|&r| corners[r]).collect();
+                        gk.clear();
+                        for &r in rows {
+                            gk.extend_from_slice(&gb[r * o..(r + 1) * o]);
                         }
+                        tiles(
+                            xb,
+                            &self.taps,
+                            &cs,
+                            &gk,
+                            o,
+                            o / LANES,
+                            &mut OutBuf::init(&mut dwp),
+                            &dw_rows,
+                            acc_epi,
+                            self.fast,
+                        );
                     }
-                }
-            }
-            let mut db = vec![0f32; o];
-            for row in gb.chunks_exact(o) {
-                for (d, v) in db.iter_mut().zip(row) {
-                    *d += v;
+                    for &r in kept {
+                        let row = &gb[r * o..(r + 1) * o];
+                        db.iter_mut().zip(row).for_each(|(d, v)| *d += v);
+                    }
                 }
             }
             if let (Some(dxb), Some(wq)) = (dxb, wq.as_ref()) {
                 // One kernel row of taps (KW·C contiguous floats in NHWC) at a time.
                 let span = g.kw * g.c;
-                let rows_a: Vec<usize> = (0..nb * p).map(|i| i * o).collect();
-                // Runs of rows in row order, `true` for tiles of the label's windows, which
-                // take only the live channels (the others' gradient is 0 there, so their
-                // products are ±0). Each input still receives its windows' sums in the same
-                // order, so dx is the same bit for bit. `None`: every row takes every channel.
-                let live = zeros
-                    .filter(|_| matches!(self.fast, Some(Simd::Avx2(_))))
-                    .and_then(|z| Some((z, z.live_out.as_deref()?, live_w.as_deref()?)));
-                let runs: Option<Vec<(core::ops::Range<usize>, bool)>> = live.map(|(z, _, _)| {
-                    let lab = &z.labels[i0 * p..(i0 + nb) * p];
-                    let mut runs: Vec<(core::ops::Range<usize>, bool)> = Vec::new();
-                    for t0 in (0..nb * p).step_by(AVX2_ROWS) {
-                        let t1 = (t0 + AVX2_ROWS).min(nb * p);
-                        let shared = lab[t0..t1].iter().all(|&l| l == z.label);
-                        match runs.last_mut() {
-                            Some((r, s)) if *s == shared => r.end = t1,
-                            _ => runs.push((t0..t1, shared)),
-                        }
-                    }
-                    runs
-                });
+                let rows: Vec<usize> = match &kept {
+                    Some(kept) => kept.clone(),
+                    None => (0..nb * p).collect(),
+                };
+                let rows_a: Vec<usize> = rows.iter().map(|&r| r * o).collect();
                 let mut out = OutBuf::init(dxb);
                 for ky in 0..g.kh {
-                    let rows_out: Vec<usize> = corners.iter().map(|c| c + ky * g.w * g.c).collect();
-                    let (Some(runs), Some((_, live, lw))) = (&runs, live) else {
-                        tiles(
-                            gb,
-                            &rows_a,
-                            &chan_steps,
-                            &wq[ky * span..],
-                            k,
-                            span / LANES,
-                            &mut out,
-                            &rows_out,
-                            acc_epi,
-                            self.fast,
-                        );
-                        continue;
-                    };
-                    // The AVX2 kernel adds onto the inputs vector by vector, each over all
-                    // rows in order (an input is one vector's column in one window and
-                    // another's in the next): the runs go inside that loop.
-                    for v in 0..span / LANES {
-                        let rows_v: Vec<usize> = rows_out.iter().map(|r| r + v * LANES).collect();
-                        for (r, shared) in runs {
-                            let (steps, wr) = if *shared {
-                                (live, lw)
-                            } else {
-                                (&chan_steps[..], &wq[..])
-                            };
-                            // No live channel: the tiles would add +0, which changes nothing.
-                            if steps.is_empty() {
-                                continue;
-                            }
-                            tiles(
-                                gb,
-                                &rows_a[r.clone()],
-                                steps,
-                                &wr[ky * span + v * LANES..],
-                                k,
-                                1,
-                                &mut out,
-                                &rows_v[r.clone()],
-                                acc_epi,
-                                self.fast,
-                            );
-                        }
-                    }
+                    let rows_out: Vec<usize> =
+                        rows.iter().map(|&r| corners[r] + ky * g.w * g.c).collect();
+                    tiles(
+                        gb,
+                        &rows_a,
+                        &chan_steps,
+                        &wq[ky * span..],
+                        k,
+                        span / LANES,
+                        &mut out,
+                        &rows_out,
+                        acc_epi,
+                        self.fast,
+                    );
                 }
             }
             (dwp, db)
@@ -1519,6 +1428,28 @@ impl Plan {
         for (pw, pb) in &partials {
             dwp.iter_mut().zip(pw).for_each(|(x, y)| *x += y);
             db.iter_mut().zip(pb).for_each(|(x, y)| *x += y);
+        }
+        // Each shared slot once: its window (the same in all its rows) times its sum.
+        if let Some(s) = shared {
+            for (si, &rep) in s.reps.iter().enumerate() {
+                if rep == usize::MAX {
+                    continue;
+                }
+                let sum = &s.sums[si * o..(si + 1) * o];
+                let corner = self.corners[rep % p];
+                let value = |t: usize| match x.image(rep / p, g.img()) {
+                    Image::F32(v) => v[corner + self.taps[t]],
+                    Image::U8(v, scale) => f32::from(v[corner + self.taps[t]]) * scale,
+                };
+                for t in 0..k {
+                    let xv = value(t);
+                    if xv != 0.0 {
+                        let row = &mut dwp[t * o..(t + 1) * o];
+                        row.iter_mut().zip(sum).for_each(|(d, v)| *d += xv * v);
+                    }
+                }
+                db.iter_mut().zip(sum).for_each(|(d, v)| *d += v);
+            }
         }
         let mut dw = vec![0f32; o * k];
         for (ki, &kk) in self.k_order.iter().enumerate() {
@@ -2124,16 +2055,91 @@ impl CustomOp3 for ConvStack {
             .saved_labels
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
+        // The labels shared in this backward: the first layer's most common (a later
+        // layer's labels are the first layer's, carried on).
+        let set = labels
+            .first()
+            .and_then(Option::as_deref)
+            .map(shared_labels)
+            .unwrap_or_default();
+        let slot_of: std::collections::HashMap<u64, u8> =
+            set.iter().enumerate().map(|(i, &l)| (l, i as u8)).collect();
+        // Per slot, what the layer above's shared windows add to the slot's gradient here
+        // (before this layer's ReLU mask).
+        let mut from_above: Option<Vec<f32>> = None;
         for l in (0..=last).rev() {
             let input = if l == 0 { x } else { Src::F32(&saved[l - 1]) };
             let mask = (l > 0 && self.relu[l - 1]).then(|| saved[l - 1].as_slice());
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
-            let zeros = labels.get(l).and_then(Option::as_deref).and_then(|lab| {
-                let y_out = if l < last { &saved[l][..] } else { y_last };
-                self.plans[l].shared(lab, self.relu[l].then_some(y_out))
-            });
+            let o = self.plans[l].g.o;
+            let rows = labels
+                .get(l)
+                .and_then(Option::as_deref)
+                .filter(|_| !set.is_empty())
+                .map(|lab| {
+                    // Runs of one label are the rule (the fill): look up each new one once.
+                    let mut run = (NO_LABEL, NO_SLOT);
+                    let slot: Vec<u8> = lab
+                        .iter()
+                        .map(|&lv| {
+                            if lv != run.0 {
+                                run = (lv, slot_of.get(&lv).copied().unwrap_or(NO_SLOT));
+                            }
+                            run.1
+                        })
+                        .collect();
+                    let mut reps = vec![usize::MAX; set.len()];
+                    let mut sums = vec![0f32; set.len() * o];
+                    for (r, &sl) in slot.iter().enumerate().filter(|(_, &s)| s != NO_SLOT) {
+                        let si = usize::from(sl);
+                        if reps[si] == usize::MAX {
+                            reps[si] = r;
+                        }
+                        let sum = &mut sums[si * o..(si + 1) * o];
+                        sum.iter_mut()
+                            .zip(&g[r * o..(r + 1) * o])
+                            .for_each(|(s, v)| *s += v);
+                    }
+                    if let Some(t) = &from_above {
+                        let y = if l < last { &saved[l][..] } else { y_last };
+                        for (si, &rep) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX)
+                        {
+                            for oc in 0..o {
+                                if !self.relu[l] || y[rep * o + oc] > 0.0 {
+                                    sums[si * o + oc] += t[si * o + oc];
+                                }
+                            }
+                        }
+                    }
+                    (slot, reps, sums)
+                });
+            let shared = rows
+                .as_ref()
+                .map(|(slot, reps, sums)| SharedRows { slot, reps, sums });
             let (dx, dwl, dbl) =
-                self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, zeros.as_ref());
+                self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, shared.as_ref());
+            // A shared window's input positions all carry its label (that is how the label
+            // was given), so the layer below needs only their sum: the slot's gradient sum
+            // times the weight summed over the kernel's positions.
+            from_above = rows.as_ref().filter(|_| l > 0).map(|(_, reps, sums)| {
+                let pg = &self.plans[l].g;
+                let (c, per) = (pg.c, pg.kh * pg.kw);
+                let mut t = vec![0f32; set.len() * c];
+                for (si, _) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX) {
+                    for oc in 0..o {
+                        let sv = sums[si * o + oc];
+                        if sv == 0.0 {
+                            continue;
+                        }
+                        for ci in 0..c {
+                            let at = (oc * c + ci) * per;
+                            let wsum: f32 = wl[at..at + per].iter().sum();
+                            t[si * c + ci] += sv * wsum;
+                        }
+                    }
+                }
+                t
+            });
             dws[l] = dwl;
             dbs[l] = dbl;
             if let Some(dx) = dx {
@@ -2749,9 +2755,10 @@ mod tests {
                 let x = crate::obs::view_images_f32(&images, view).unwrap();
                 let theirs = run(conv_stack_nhwc(&x, &layers).unwrap());
                 for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
-                    // Tensors 1, 3, 5 are the weight gradients: a shared window's products
-                    // are summed in another order (see `Plan::backward_skipping`).
-                    if masked && i % 2 == 1 {
+                    // Tensor 0 is the output, then each layer's weight and bias gradients:
+                    // a shared window's products are summed in another order (see
+                    // `Plan::backward_skipping`).
+                    if masked && i > 0 {
                         let f = |v: &[u32]| v.iter().map(|&u| f32::from_bits(u)).collect();
                         let (a, b): (Vec<f32>, Vec<f32>) = (f(a), f(b));
                         let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -2761,8 +2768,8 @@ mod tests {
                             .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
                         assert!(
                             err <= 1e-5 * scale,
-                            "view {view}, portable {portable}: weight gradient {i} off by \
-                             {err} (largest {scale})"
+                            "view {view}, portable {portable}: gradient {i} off by {err} \
+                             (largest {scale})"
                         );
                         continue;
                     }
