@@ -1479,7 +1479,8 @@ std::thread_local! {
 }
 
 /// Whether later convolution stacks on this thread compute each distinct uniform window once
-/// (the default, `true`; the same outputs bit for bit either way): for tests and benchmarks.
+/// (the default, `true`; the same outputs bit for bit either way, the gradients the same up to
+/// float rounding): for tests and benchmarks.
 pub fn set_share_windows(on: bool) {
     SHARE_WINDOWS.with(|c| c.set(on));
 }
