@@ -103,6 +103,7 @@ fn forward_flops(cfg: &PolicyConfig, agent: &docir_policy::ActorCritic) -> Resul
 
 fn main() -> Result<()> {
     docir_policy::tune_allocator();
+    docir_policy::candle_ops_inline();
     let a = Args::parse();
     // Before candle or rayon start a pool.
     std::env::set_var("RAYON_NUM_THREADS", a.threads.max(1).to_string());

@@ -73,6 +73,7 @@ struct Args {
 fn main() -> Result<()> {
     // Large tensors are made afresh every step: keep them in the heap (see its docs).
     docir_policy::tune_allocator();
+    docir_policy::candle_ops_inline();
     let a = Args::parse();
     let device = docir_policy::device(&a.device)?;
     let resolved = resolve(&a.checkpoint)?;

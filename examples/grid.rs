@@ -104,6 +104,7 @@ enum Cmd {
 fn main() -> Result<()> {
     // Large tensors are made afresh every step: keep them in the heap (see its docs).
     docir_policy::tune_allocator();
+    docir_policy::candle_ops_inline();
     match Args::parse().cmd {
         Cmd::Run { spec, workers } => run(&spec, workers),
         Cmd::Job {

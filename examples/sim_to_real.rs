@@ -140,6 +140,7 @@ fn main() -> Result<()> {
     env_logger::Builder::from_env(env_logger::Env::default().default_filter_or("warn")).init();
     // Large tensors are made afresh every step: keep them in the heap (see its docs).
     docir_policy::tune_allocator();
+    docir_policy::candle_ops_inline();
     let args = Args::parse();
     // Before candle or rayon start any thread pool.
     std::env::set_var("RAYON_NUM_THREADS", args.threads.max(1).to_string());

@@ -121,6 +121,7 @@ fn parse_target(s: &str) -> Result<TargetMode, String> {
 fn main() -> Result<()> {
     // Large tensors are made afresh every step: keep them in the heap (see its docs).
     docir_policy::tune_allocator();
+    docir_policy::candle_ops_inline();
     let a = Args::parse();
     let device = docir_policy::device(&a.device)?;
     let mut env = match &a.env_config {

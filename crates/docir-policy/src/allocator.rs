@@ -1,4 +1,4 @@
-//! The process's allocator settings, for binaries that train or evaluate.
+//! Process settings for binaries that train or evaluate: the allocator, candle's thread pool.
 // mallopt is the only way to set glibc's allocator parameters.
 #![allow(unsafe_code)]
 
@@ -24,4 +24,21 @@ pub fn tune_allocator() {
             libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
         }
     });
+}
+
+/// Runs candle's element-wise ops on the calling thread (`CANDLE_NUM_THREADS=1`) unless the
+/// environment already sets that variable: for a process that trains or evaluates, first
+/// thing in `main`, before any tensor op (candle reads it once).
+///
+/// Candle runs its element-wise ops on a thread pool of its own (by default one thread per
+/// core, like rayon's), whose workers spin between ops. This crate's heavy work (the
+/// convolutions, the products, the rollout) runs on rayon's threads, and on the same cores
+/// candle's spinning takes their time: one DOCIR run on two threads trained at 668–708 env
+/// steps/s with candle's pool and 692–760 without it, alternated on an idle machine, and the
+/// gap was wider beside other work (docs/BENCHMARKS.md). Candle's matrix products use rayon's
+/// threads and are not affected. A no-op where the variable is set.
+pub fn candle_ops_inline() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
 }
