@@ -10,7 +10,9 @@
 //! `DOCIR_FR3_MJCF` override where they are. Without them these tests fail, never skip.
 //!
 //! libfranka's port is fixed (1337), so every simulator binds its own loopback address
-//! 127.0.P.N (P from the process id, N from a counter): the tests run in parallel.
+//! 127.0.P.N (P from the process id, N from a counter). The tests take turns all the same
+//! (`one_at_a_time`): a Python MuJoCo simulator each, streaming state at 1 kHz, on a 2-core CI
+//! machine stalled a stream past the driver's 20 ms state deadline now and then.
 #![cfg(feature = "franka")]
 
 use core::sync::atomic::{AtomicBool, Ordering};
@@ -25,6 +27,13 @@ use docir::robot::{
     Arm, ArmState, EeDeltaCommand, EnvelopeConfig, Error, ErrorKind, LimitStrategy, SafeArm,
     SafeArmError, SafetyEnvelope, StdClock,
 };
+
+/// Serialises the tests (see the module docs).
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TURN.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 /// One control period of the policy loop (20 Hz).
 const PERIOD: Duration = Duration::from_millis(50);
@@ -167,6 +176,7 @@ fn rot(q: &[f32; 4]) -> [[f64; 3]; 3] {
 
 #[test]
 fn connect_sets_the_tcp_and_moves_nothing() {
+    let _turn = one_at_a_time();
     let sim = Sim::start(None);
     let mut arm = connect(&sim);
     let first = arm.state().unwrap();
@@ -314,11 +324,13 @@ fn go_home(reported_offset: Option<[f64; 3]>) {
 
 #[test]
 fn go_home_reaches_the_target_in_the_model_frame() {
+    let _turn = one_at_a_time();
     go_home(None);
 }
 
 #[test]
 fn go_home_reaches_the_target_on_a_robot_whose_reported_frame_differs() {
+    let _turn = one_at_a_time();
     go_home(Some([0.0, 0.0, 0.05]));
 }
 
@@ -356,6 +368,7 @@ fn assert_network_error(e: &SafeArmError<FrankaArmError>, host: &str) {
 
 #[test]
 fn killing_the_simulator_is_a_network_error_within_one_period() {
+    let _turn = one_at_a_time();
     let t0 = Instant::now();
     let mut sim = Sim::start(None);
     let host = sim.host.clone();
@@ -384,6 +397,7 @@ fn killing_the_simulator_is_a_network_error_within_one_period() {
 
 #[test]
 fn stop_motion_after_an_error_does_not_hang() {
+    let _turn = one_at_a_time();
     // A frozen simulator (SIGSTOP): the TCP connection stays open and the state stream just
     // stops, as with a pulled cable; only the state's age shows it.
     let t0 = Instant::now();
@@ -424,6 +438,7 @@ fn stop_motion_after_an_error_does_not_hang() {
 
 #[test]
 fn a_port_that_accepts_and_never_answers_fails_within_the_deadline() {
+    let _turn = one_at_a_time();
     let host = fresh_host();
     let listener = TcpListener::bind((host.as_str(), 1337)).unwrap();
     listener.set_nonblocking(true).unwrap();
