@@ -869,6 +869,85 @@ fn shared_labels(labels: &[u64]) -> Vec<u64> {
         .collect()
 }
 
+/// A layer's rows for its backward's [`SharedRows`]: each row's slot (`lab`: the layer's
+/// window labels), one row per slot, and per slot the output gradient `g` (`o` floats a row)
+/// summed over its rows, plus `from_above` (what the layer above's shared windows give the
+/// slot) through this layer's ReLU mask where it has one (`relu_out`: its output; the
+/// slot's rows hold one value, so one mask).
+fn shared_rows(
+    lab: &[u64],
+    slot_of: &std::collections::HashMap<u64, u8>,
+    slots: usize,
+    g: &[f32],
+    o: usize,
+    from_above: Option<&[f32]>,
+    relu_out: Option<&[f32]>,
+) -> (Vec<u8>, Vec<usize>, Vec<f32>) {
+    // Runs of one label are the rule (the fill): look up each new one once.
+    let mut run = (NO_LABEL, NO_SLOT);
+    let slot: Vec<u8> = lab
+        .iter()
+        .map(|&lv| {
+            if lv != run.0 {
+                run = (lv, slot_of.get(&lv).copied().unwrap_or(NO_SLOT));
+            }
+            run.1
+        })
+        .collect();
+    let mut reps = vec![usize::MAX; slots];
+    let mut sums = vec![0f32; slots * o];
+    for (r, &sl) in slot.iter().enumerate().filter(|(_, &s)| s != NO_SLOT) {
+        let si = usize::from(sl);
+        if reps[si] == usize::MAX {
+            reps[si] = r;
+        }
+        let sum = &mut sums[si * o..(si + 1) * o];
+        sum.iter_mut()
+            .zip(&g[r * o..(r + 1) * o])
+            .for_each(|(s, v)| *s += v);
+    }
+    if let Some(t) = from_above {
+        for (si, &rep) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX) {
+            for oc in 0..o {
+                if relu_out.is_none_or(|y| y[rep * o + oc] > 0.0) {
+                    sums[si * o + oc] += t[si * o + oc];
+                }
+            }
+        }
+    }
+    (slot, reps, sums)
+}
+
+/// What a layer's shared windows give each slot one layer down. A shared window's input
+/// positions all carry its label (that is how the label was given), so the layer below needs
+/// only their sum: the slot's gradient sum times the weight (`w`, OIHW, `o × c × per`) summed
+/// over the kernel's positions.
+fn passed_down(
+    reps: &[usize],
+    sums: &[f32],
+    w: &[f32],
+    (o, c, per): (usize, usize, usize),
+) -> Vec<f32> {
+    let wsum: Vec<f32> = w
+        .chunks_exact(per)
+        .take(o * c)
+        .map(|k| k.iter().sum())
+        .collect();
+    let mut t = vec![0f32; reps.len() * c];
+    for (si, _) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX) {
+        for oc in 0..o {
+            let sv = sums[si * o + oc];
+            if sv == 0.0 {
+                continue;
+            }
+            for ci in 0..c {
+                t[si * c + ci] += sv * wsum[oc * c + ci];
+            }
+        }
+    }
+    t
+}
+
 /// Sizes of a channels-last convolution and the offset tables of its windows.
 #[derive(Clone, Debug)]
 struct Plan {
@@ -1377,9 +1456,13 @@ impl Plan {
             if let (Some(dxb), Some(wq)) = (dxb, wq.as_ref()) {
                 // One kernel row of taps (KW·C contiguous floats in NHWC) at a time.
                 let span = g.kw * g.c;
-                let rows: Vec<usize> = match &kept {
-                    Some(kept) => kept.clone(),
-                    None => (0..nb * p).collect(),
+                let every: Vec<usize>;
+                let rows: &[usize] = match &kept {
+                    Some(kept) => kept,
+                    None => {
+                        every = (0..nb * p).collect();
+                        &every
+                    }
                 };
                 let rows_a: Vec<usize> = rows.iter().map(|&r| r * o).collect();
                 let mut out = OutBuf::init(dxb);
@@ -1437,7 +1520,8 @@ impl Plan {
                 }
                 let sum = &s.sums[si * o..(si + 1) * o];
                 let corner = self.corners[rep % p];
-                let value = |t: usize| match x.image(rep / p, g.img()) {
+                let img = x.image(rep / p, g.img());
+                let value = |t: usize| match img {
                     Image::F32(v) => v[corner + self.taps[t]],
                     Image::U8(v, scale) => f32::from(v[corner + self.taps[t]]) * scale,
                 };
@@ -2073,73 +2157,30 @@ impl CustomOp3 for ConvStack {
             let mask = (l > 0 && self.relu[l - 1]).then(|| saved[l - 1].as_slice());
             let wl = &w[self.w_off[l]..self.w_off[l + 1]];
             let o = self.plans[l].g.o;
+            let relu_out = self.relu[l].then(|| if l < last { &saved[l][..] } else { y_last });
             let rows = labels
                 .get(l)
                 .and_then(Option::as_deref)
                 .filter(|_| !set.is_empty())
                 .map(|lab| {
-                    // Runs of one label are the rule (the fill): look up each new one once.
-                    let mut run = (NO_LABEL, NO_SLOT);
-                    let slot: Vec<u8> = lab
-                        .iter()
-                        .map(|&lv| {
-                            if lv != run.0 {
-                                run = (lv, slot_of.get(&lv).copied().unwrap_or(NO_SLOT));
-                            }
-                            run.1
-                        })
-                        .collect();
-                    let mut reps = vec![usize::MAX; set.len()];
-                    let mut sums = vec![0f32; set.len() * o];
-                    for (r, &sl) in slot.iter().enumerate().filter(|(_, &s)| s != NO_SLOT) {
-                        let si = usize::from(sl);
-                        if reps[si] == usize::MAX {
-                            reps[si] = r;
-                        }
-                        let sum = &mut sums[si * o..(si + 1) * o];
-                        sum.iter_mut()
-                            .zip(&g[r * o..(r + 1) * o])
-                            .for_each(|(s, v)| *s += v);
-                    }
-                    if let Some(t) = &from_above {
-                        let y = if l < last { &saved[l][..] } else { y_last };
-                        for (si, &rep) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX)
-                        {
-                            for oc in 0..o {
-                                if !self.relu[l] || y[rep * o + oc] > 0.0 {
-                                    sums[si * o + oc] += t[si * o + oc];
-                                }
-                            }
-                        }
-                    }
-                    (slot, reps, sums)
+                    shared_rows(
+                        lab,
+                        &slot_of,
+                        set.len(),
+                        &g,
+                        o,
+                        from_above.as_deref(),
+                        relu_out,
+                    )
                 });
             let shared = rows
                 .as_ref()
                 .map(|(slot, reps, sums)| SharedRows { slot, reps, sums });
             let (dx, dwl, dbl) =
                 self.plans[l].backward_skipping(input, wl, &g, l > 0, mask, shared.as_ref());
-            // A shared window's input positions all carry its label (that is how the label
-            // was given), so the layer below needs only their sum: the slot's gradient sum
-            // times the weight summed over the kernel's positions.
             from_above = rows.as_ref().filter(|_| l > 0).map(|(_, reps, sums)| {
                 let pg = &self.plans[l].g;
-                let (c, per) = (pg.c, pg.kh * pg.kw);
-                let mut t = vec![0f32; set.len() * c];
-                for (si, _) in reps.iter().enumerate().filter(|(_, &r)| r != usize::MAX) {
-                    for oc in 0..o {
-                        let sv = sums[si * o + oc];
-                        if sv == 0.0 {
-                            continue;
-                        }
-                        for ci in 0..c {
-                            let at = (oc * c + ci) * per;
-                            let wsum: f32 = wl[at..at + per].iter().sum();
-                            t[si * c + ci] += sv * wsum;
-                        }
-                    }
-                }
-                t
+                passed_down(reps, sums, wl, (o, pg.c, pg.kh * pg.kw))
             });
             dws[l] = dwl;
             dbs[l] = dbl;
