@@ -88,8 +88,9 @@ struct Args {
     /// Segment the two views one after the other instead of on two threads.
     #[arg(long)]
     serial_segmentation: bool,
-    /// Run the segmenters' ViT products in bf16 on Intel AMX tiles (CPUs that have them;
-    /// a warning and f32 elsewhere): for ViT-S/14 segmenters, ~2× faster.
+    /// Run the segmenters' ViT products in bf16 on Intel AMX tiles or with AVX-512 BF16
+    /// (CPUs that have either; a warning and f32 elsewhere): for ViT-S/14 segmenters,
+    /// 1.5–2× faster.
     #[arg(long)]
     bf16_segmenter: bool,
     /// candle device.
@@ -242,7 +243,7 @@ fn load_segmenter(args: &Args, device: &candle_core::Device) -> Result<LearnedMa
     masks.set_parallel(!args.serial_segmentation);
     if args.bf16_segmenter && !masks.set_bf16_products(true) {
         eprintln!(
-            "warning: --bf16-segmenter: this CPU has no AMX-BF16 tiles; the segmenter stays f32"
+            "warning: --bf16-segmenter: this CPU has neither AMX-BF16 tiles nor AVX-512 BF16; the segmenter stays f32"
         );
     }
     Ok(masks)

@@ -12,7 +12,7 @@
 #   speed swings within seconds, many short rounds (e.g. ROUNDS=6 SECS=0.6 REPS=2) and the
 #   fastest round of each side (the table's last column) compare the implementations better
 #   than medians of few long ones.
-#   BF16=1 in the environment: both sides also time bf16 (candle `--bf16`: AMX tiles;
+#   BF16=1 in the environment: both sides also time bf16 (candle `--bf16`: AMX tiles or AVX-512 BF16;
 #   PyTorch `--bf16`: autocast, oneDNN), and the table gets the bf16 columns.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -68,7 +68,7 @@ for t in (2, 1):
 bf16 = [k for k in rows if k[0] == "candle-bf16"]
 if bf16:
     print()
-    print("| input | batch | threads | candle bf16 (AMX) ms | PyTorch bf16 (autocast) ms | ratio per round (PyTorch/candle) |")
+    print("| input | batch | threads | candle bf16 ms | PyTorch bf16 (autocast) ms | ratio per round (PyTorch/candle) |")
     print("| --- | --- | --- | --- | --- | --- |")
     for t in (2, 1):
         for s, b in shapes:

@@ -98,7 +98,7 @@ impl LearnedMasks {
         self.parallel = parallel;
     }
 
-    /// Runs the segmenters' ViT products in bf16 on Intel AMX tiles where the CPU has them
+    /// Runs the segmenters' ViT products in bf16 where the CPU can (AMX tiles or AVX-512 BF16)
     /// ([`Segmenter::set_bf16_products`]); returns whether they will. Off by default.
     pub fn set_bf16_products(&mut self, on: bool) -> bool {
         let active = self.base.set_bf16_products(on);

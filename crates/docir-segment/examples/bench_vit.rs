@@ -36,11 +36,13 @@
 //! layer (`Vit::with_block_training_op(false)`, the same values) is timed too, the two
 //! alternated rep by rep.
 //!
-//! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles
-//! (`Segmenter::set_bf16_products`; only where the CPU has AMX-BF16): the forward table gets
+//! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles or
+//! with AVX-512 BF16 (`Segmenter::set_bf16_products`; only where the CPU has either; the
+//! JSON's `bf16_kernel` says which): the forward table gets
 //! its ms per call, and `--both-views` a `vits14_bf16` segmenter and the share of pixels whose
 //! id equals the f32 segmenter's on the same frames (random weights: near-tied logits make
-//! this a lower bound for a trained model).
+//! this a lower bound for a trained model). `--only NAME` times one of the segmenters
+//! (`vits14`, `vits14_bf16`, `small`), e.g. under a profiler.
 
 use std::time::Instant;
 
@@ -60,6 +62,7 @@ struct Args {
     bf16: bool,
     backward: usize,
     train_batch: usize,
+    only: Option<String>,
 }
 
 fn parse() -> Result<Args> {
@@ -74,6 +77,7 @@ fn parse() -> Result<Args> {
         bf16: false,
         backward: 0,
         train_batch: 8,
+        only: None,
     };
     let mut it = std::env::args().skip(1);
     let bad = |m: String| SegmentError::InvalidConfig(m);
@@ -103,6 +107,7 @@ fn parse() -> Result<Args> {
             }
             "--steps" => a.steps = val()?.parse().map_err(|e| bad(format!("--steps: {e}")))?,
             "--frame" => a.frame = val()?.parse().map_err(|e| bad(format!("--frame: {e}")))?,
+            "--only" => a.only = Some(val()?),
             _ => return Err(bad(format!("unknown argument {k}"))),
         }
     }
@@ -221,13 +226,23 @@ fn both_views(a: &Args) -> Result<()> {
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     let amx = a.bf16 && Vit::bf16_available();
     if a.bf16 && !amx {
-        eprintln!("--bf16: this CPU has no AMX-BF16 (or the OS refused the tile state): skipped");
+        eprintln!(
+            "--bf16: this CPU has neither AMX-BF16 (granted by the OS) nor AVX-512 BF16: skipped"
+        );
     }
     let mut variants = vec![("vits14", vits.clone(), false)];
     if amx {
         variants.push(("vits14_bf16", vits, true));
     }
     variants.push(("small", small, false));
+    if let Some(only) = &a.only {
+        variants.retain(|v| v.0 == only);
+        if variants.is_empty() {
+            return Err(SegmentError::InvalidConfig(format!(
+                "--only {only}: not one of vits14, vits14_bf16 (with --bf16), small"
+            )));
+        }
+    }
     let mut agreement = None;
     for (name, cfg, bf16) in variants {
         let mut base = Segmenter::random(cfg.clone(), 0, &dev)?;
@@ -320,6 +335,7 @@ fn both_views(a: &Args) -> Result<()> {
             "bench": "both_views",
             "frame": [f, f],
             "threads": threads,
+            "bf16_kernel": Vit::bf16_kernel(),
             "steps": a.steps,
             "bf16_id_agreement": agreement,
             "results": rows,
@@ -419,6 +435,7 @@ fn backward(a: &Args) -> Result<()> {
             "bench": "backward",
             "model": "vits14",
             "threads": threads,
+            "bf16_kernel": Vit::bf16_kernel(),
             "secs": a.secs,
             "reps": a.reps,
             "results": rows,
@@ -459,12 +476,14 @@ fn main() -> Result<()> {
     bf16.set_bf16_products(true);
     let amx = a.bf16 && Vit::bf16_available();
     if a.bf16 && !amx {
-        eprintln!("--bf16: this CPU has no AMX-BF16 (or the OS refused the tile state): skipped");
+        eprintln!(
+            "--bf16: this CPU has neither AMX-BF16 (granted by the OS) nor AVX-512 BF16: skipped"
+        );
     }
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
     println!(
-        "| input | batch | candle ms (fused) | CPU ms (fused) | candle ms (candle ops) | candle ms (bf16 AMX) |"
+        "| input | batch | candle ms (fused) | CPU ms (fused) | candle ms (candle ops) | candle ms (bf16) |"
     );
     println!("| --- | --- | --- | --- | --- | --- |");
     for &s in &a.sizes {
@@ -494,7 +513,7 @@ fn main() -> Result<()> {
                 "ms_per_call": (ms * 10.0).round() / 10.0,
                 "cpu_ms_per_call": cpu.map(|c| (c * 10.0).round() / 10.0),
                 "ms_per_call_candle_ops": ms_ref.map(|r| (r * 10.0).round() / 10.0),
-                "ms_per_call_bf16_amx": ms_bf16.map(|r| (r * 10.0).round() / 10.0),
+                "ms_per_call_bf16": ms_bf16.map(|r| (r * 10.0).round() / 10.0),
             }));
         }
     }
@@ -504,6 +523,7 @@ fn main() -> Result<()> {
             "impl": "candle",
             "model": "vits14",
             "threads": threads,
+            "bf16_kernel": Vit::bf16_kernel(),
             "secs": a.secs,
             "reps": a.reps,
             "results": rows,

@@ -1,12 +1,20 @@
-//! Linear layers in bf16 on Intel AMX tiles (f32 accumulation), for inference only.
+//! Linear layers in bf16 with f32 sums, for inference only: on Intel AMX tiles, or with
+//! AVX-512 BF16 dot products where there are no tiles.
 //!
 //! Sapphire Rapids and later Xeons multiply 16×32 bf16 tiles by 32×16 bf16 tiles into 16×16
-//! f32 tiles (`tdpbf16ps`) at many times the AVX-512 f32 FMA rate. The ViT's four products
-//! per block (qkv, proj, fc1, fc2) take most of a forward; here they run on tiles:
+//! f32 tiles (`tdpbf16ps`) at many times the AVX-512 f32 FMA rate. CPUs with AVX-512 BF16 and
+//! no AMX (AMD Zen 4 and later, Intel Cooper Lake) have `vdpbf16ps`, which multiplies 16
+//! pairs of bf16 values per register into f32 sums at the f32 FMA's issue rate: twice its
+//! FLOPs (measured on an AMD EPYC Zen 4: 203–215 against 97–107 GFLOP/s on one core). The
+//! ViT's four products per block (qkv, proj, fc1, fc2) take most of a forward; here they
+//! run in bf16:
 //! - the weight is packed once per layer ([`PackedBf16`]): rounded to bf16, padded to whole
-//!   tiles, in the pair-interleaved ("VNNI") layout the instruction reads its second operand in;
+//!   tiles, in the pair-interleaved ("VNNI") layout both instructions read their second
+//!   operand in (a tile row is one 16-column register of `vdpbf16ps`);
 //! - each call rounds the activations to bf16 into row blocks of 32, and computes 32×32 output
-//!   blocks with four accumulator tiles, two A and two B tiles per 32-deep step.
+//!   blocks: with four accumulator tiles, two A and two B tiles per 32-deep step, or with 8
+//!   rows × 32 columns in 16 registers at a time, one broadcast pair of each row per two
+//!   dot products.
 //!
 //! Rounding the inputs to bf16 (8 bits of mantissa) changes the outputs by about 1e-2
 //! relative: an opt-in for segmentation, whose argmax rarely moves (tests and `bench_vit`
@@ -16,7 +24,7 @@
 //! checked with CPUID and Linux is asked for the tile state (`arch_prctl`) once, so
 //! [`available`] is false on other CPUs and systems and the callers keep the f32 products.
 // The tile loads and stores and the permission request are `asm!`: each block says what it
-// touches.
+// touches. The AVX-512 kernel reads through raw pointers within the same extents.
 #![allow(unsafe_code)]
 
 use rayon::prelude::*;
@@ -28,25 +36,55 @@ const TILE_K: usize = 32;
 /// Output rows (and columns) of one kernel call: 2×2 accumulator tiles.
 const BLOCK: usize = 32;
 
-/// Whether the CPU has AMX-BF16 and the OS granted this process the tile state (checked
-/// once).
-pub(crate) fn available() -> bool {
+/// Which bf16 product kernel this CPU runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kernel {
+    /// AMX tiles (`tdpbf16ps`), the tile state granted by the OS.
+    Amx,
+    /// AVX-512 BF16 dot products (`vdpbf16ps`).
+    Avx512Bf16,
+}
+
+/// The kernel for this CPU (checked once): AMX where the CPU has it and the OS grants the
+/// tile state, else AVX-512 BF16 (with AVX-512F and BW for the conversions), else none.
+fn kernel() -> Option<Kernel> {
     #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
     {
         use std::sync::OnceLock;
-        static OK: OnceLock<bool> = OnceLock::new();
-        *OK.get_or_init(|| {
+        static K: OnceLock<Option<Kernel>> = OnceLock::new();
+        *K.get_or_init(|| {
             // CPUID leaf 7 (structured extended features) sub-leaf 0: EDX bit 22 AMX-BF16,
             // bit 24 AMX-TILE.
             let r = core::arch::x86_64::__cpuid_count(7, 0);
-            let cpu = r.edx & (1 << 22) != 0 && r.edx & (1 << 24) != 0;
-            cpu && request_tile_permission()
+            let amx = r.edx & (1 << 22) != 0 && r.edx & (1 << 24) != 0;
+            if amx && request_tile_permission() {
+                return Some(Kernel::Amx);
+            }
+            (std::arch::is_x86_feature_detected!("avx512bf16")
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw"))
+            .then_some(Kernel::Avx512Bf16)
         })
     }
     #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
     {
-        false
+        None
     }
+}
+
+/// Whether this CPU runs bf16 products here: AMX-BF16 with the tile state granted, or
+/// AVX-512 BF16 (checked once).
+pub(crate) fn available() -> bool {
+    kernel().is_some()
+}
+
+/// The name of the bf16 kernel this CPU runs (`"amx"` or `"avx512_bf16"`), `None` without
+/// one: what benchmarks report beside their bf16 figures.
+pub(crate) fn kernel_name() -> Option<&'static str> {
+    kernel().map(|k| match k {
+        Kernel::Amx => "amx",
+        Kernel::Avx512Bf16 => "avx512_bf16",
+    })
 }
 
 /// Asks Linux for the AMX tile data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`); a
@@ -256,6 +294,91 @@ unsafe fn block_32x32(
     }
 }
 
+/// `C[nr × nc] (+)= a · B` for one 32-column block `nb` of `w` with AVX-512 BF16 dot
+/// products (no tiles): 8 rows × 32 columns at a time in 16 accumulators; per pair of
+/// depths, each row's two bf16 values broadcast as one 32-bit lane and one `vdpbf16ps` per
+/// 16-column half (a B tile row: 16 columns of pairs). Unlike the tiles it computes only
+/// the rows (in eights) and 16-column halves that exist, to the weight's depth `k` (rounded
+/// up to a pair) rather than the padded one, and writes `C` in place with masked stores.
+///
+/// # Safety
+/// The CPU has AVX-512F and AVX-512 BF16; `1 ≤ nr ≤ 32`, `1 ≤ nc ≤ 32`, `nb < np / 32`;
+/// `a.len() ≥ 31 · a_rs + kp` (every row of a 32-row block readable, as for
+/// [`block_32x32`]); `c` is valid for reads and writes of `nr` rows of `nc` f32 `c_rs`
+/// values apart and overlaps neither `a` nor `w`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_avx512(
+    a: &[u16],
+    a_rs: usize,
+    w: &PackedBf16,
+    nb: usize,
+    c: *mut f32,
+    c_rs: usize,
+    acc: bool,
+    (nr, nc): (usize, usize),
+) {
+    use core::arch::x86_64::*;
+    const R: usize = 8;
+    debug_assert!(a.len() >= (BLOCK - 1) * a_rs + w.kp && (1..=BLOCK).contains(&nr));
+    // Column block nb's two B tile columns, each `kp / 2` rows of 32 values (its tiles for
+    // consecutive 32-deep steps are adjacent in `data`).
+    let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
+    // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
+    let pairs = w.k.div_ceil(2);
+    let lanes = |n: usize| -> __mmask16 { (((1u32 << n.min(16)) - 1) & 0xFFFF) as __mmask16 };
+    let (m0, m1) = (lanes(nc), lanes(nc.saturating_sub(TILE_ROWS)));
+    // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32` values lie
+    // inside `data` (`kp · np` values), and `pairs ≤ kp / 2`; every A read is the pair at
+    // `r · a_rs + 2p` for r < 32, 2p + 1 < kp, inside `a` by the contract; C is read and
+    // written only at rows < nr and, through the masks, columns < nc.
+    unsafe {
+        let b0 = w.data.as_ptr().add(2 * nb * col);
+        let b1 = w.data.as_ptr().add((2 * nb + 1) * col);
+        let two = nc > TILE_ROWS;
+        for g in 0..nr.div_ceil(R) {
+            let ap = a.as_ptr().add(g * R * a_rs);
+            let mut s0 = [_mm512_setzero_ps(); R];
+            let mut s1 = [_mm512_setzero_ps(); R];
+            if two {
+                for p in 0..pairs {
+                    let v0: __m512bh =
+                        core::mem::transmute(_mm512_loadu_si512(b0.add(p * 32).cast()));
+                    let v1: __m512bh =
+                        core::mem::transmute(_mm512_loadu_si512(b1.add(p * 32).cast()));
+                    for r in 0..R {
+                        let pair = ap.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
+                        let x: __m512bh = core::mem::transmute(_mm512_set1_epi32(pair));
+                        s0[r] = _mm512_dpbf16_ps(s0[r], x, v0);
+                        s1[r] = _mm512_dpbf16_ps(s1[r], x, v1);
+                    }
+                }
+            } else {
+                for p in 0..pairs {
+                    let v0: __m512bh =
+                        core::mem::transmute(_mm512_loadu_si512(b0.add(p * 32).cast()));
+                    for r in 0..R {
+                        let pair = ap.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
+                        let x: __m512bh = core::mem::transmute(_mm512_set1_epi32(pair));
+                        s0[r] = _mm512_dpbf16_ps(s0[r], x, v0);
+                    }
+                }
+            }
+            for r in 0..R.min(nr - g * R) {
+                let cr = c.add((g * R + r) * c_rs);
+                let (mut y0, mut y1) = (s0[r], s1[r]);
+                if acc {
+                    y0 = _mm512_add_ps(y0, _mm512_maskz_loadu_ps(m0, cr));
+                    y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, cr.add(TILE_ROWS)));
+                }
+                _mm512_mask_storeu_ps(cr, m0, y0);
+                _mm512_mask_storeu_ps(cr.add(TILE_ROWS), m1, y1);
+            }
+        }
+    }
+}
+
 /// Rounds `src` to bf16 into `dst` (the shorter length).
 pub(crate) fn to_bf16(dst: &mut [u16], src: &[f32]) {
     #[inline(always)]
@@ -270,9 +393,9 @@ pub(crate) fn to_bf16(dst: &mut [u16], src: &[f32]) {
         fn wide(dst: &mut [u16], src: &[f32]) {
             generic(dst, src)
         }
-        // Every CPU with AMX has AVX-512F and BW.
         if available() {
-            // SAFETY: AMX-BF16 CPUs (Sapphire Rapids on) have AVX-512F and AVX-512BW.
+            // SAFETY: AMX-BF16 CPUs (Sapphire Rapids on) have AVX-512F and AVX-512BW, and
+            // `kernel` checked both for the AVX-512 BF16 one.
             unsafe { wide(dst, src) };
             return;
         }
@@ -292,7 +415,7 @@ pub(crate) fn operand_len(rows: usize, a_rs: usize, w: &PackedBf16) -> usize {
 /// 32 are spread over `threads` rayon tasks.
 ///
 /// # Errors
-/// A message naming the mismatch when the extents disagree, or when AMX is not
+/// A message naming the mismatch when the extents disagree, or when no bf16 kernel is
 /// [`available`] (the callers check first).
 pub(crate) fn matmul(
     dst: &mut [f32],
@@ -302,14 +425,14 @@ pub(crate) fn matmul(
     acc: bool,
     threads: usize,
 ) -> Result<(), String> {
-    if !available() {
-        return Err("AMX bf16 is not available on this CPU".into());
-    }
+    let Some(kernel) = kernel() else {
+        return Err("no bf16 products on this CPU (neither AMX-BF16 nor AVX-512 BF16)".into());
+    };
     let n = w.n;
     let rows = dst.len() / n;
     if dst.len() != rows * n || (rows > 0 && a.len() < operand_len(rows, a_rs, w)) {
         return Err(format!(
-            "AMX product: operand of {} values for {rows} rows {a_rs} apart, output {} for a \
+            "bf16 product: operand of {} values for {rows} rows {a_rs} apart, output {} for a \
              {}×{n} weight",
             a.len(),
             dst.len(),
@@ -320,13 +443,16 @@ pub(crate) fn matmul(
     {
         let blocks = rows.div_ceil(BLOCK);
         let per_task = blocks.div_ceil(threads.max(1)).max(1);
+        let amx = kernel == Kernel::Amx;
         let task = |(task, out): (usize, &mut [f32])| {
-            let cfg = TileConfig::new();
-            // SAFETY: loads a valid palette-1 configuration (`TileConfig::new`) from a
-            // 64-byte aligned buffer; AMX is available (checked above).
-            unsafe {
-                core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
-            };
+            if amx {
+                let cfg = TileConfig::new();
+                // SAFETY: loads a valid palette-1 configuration (`TileConfig::new`) from a
+                // 64-byte aligned buffer; AMX is available (checked above).
+                unsafe {
+                    core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
+                };
+            }
             let mut c = vec![0f32; BLOCK * BLOCK];
             let row0 = task * per_task * BLOCK;
             let task_rows = out.len() / n;
@@ -335,14 +461,23 @@ pub(crate) fn matmul(
                 let ab = &a[(row0 + rb) * a_rs..];
                 for nb in 0..w.np / BLOCK {
                     let nc = BLOCK.min(n - nb * BLOCK);
-                    if nr == BLOCK && nc == BLOCK {
-                        let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
-                        // SAFETY: the configuration above is loaded on this thread; `ab` holds
+                    let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
+                    if !amx {
+                        // SAFETY: `kernel` found AVX-512F and AVX-512 BF16; `ab` holds
                         // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
                         // this block starts at a multiple of 32 rows below `rows`);
-                        // `nb < np / 32`; the 32 × 32 block of `out` at row `rb`, column
-                        // `nb · 32`, rows `n ≥ 32` apart, is inside `out` (32 whole rows and
-                        // columns remain) and borrowed exclusively.
+                        // `nb < np / 32`; the `nr × nc` block of `out` at row `rb`, column
+                        // `nb · 32`, rows `n` apart, is inside `out` and borrowed
+                        // exclusively.
+                        unsafe { block_avx512(ab, a_rs, w, nb, d, n, acc, (nr, nc)) };
+                        continue;
+                    }
+                    if nr == BLOCK && nc == BLOCK {
+                        // SAFETY: the configuration above is loaded on this thread; `ab` holds
+                        // `31 · a_rs + kp` values (as above); `nb < np / 32`; the 32 × 32
+                        // block of `out` at row `rb`, column `nb · 32`, rows `n ≥ 32` apart,
+                        // is inside `out` (32 whole rows and columns remain) and borrowed
+                        // exclusively.
                         unsafe { block_32x32(ab, a_rs, w, nb, d, n, acc) };
                         continue;
                     }
@@ -361,8 +496,10 @@ pub(crate) fn matmul(
                     }
                 }
             }
-            // SAFETY: releases this thread's tile state (no operands).
-            unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
+            if amx {
+                // SAFETY: releases this thread's tile state (no operands).
+                unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
+            }
         };
         let chunk = per_task * BLOCK * n;
         if threads <= 1 {
@@ -390,7 +527,7 @@ pub(crate) fn linear(
     let rows = x.len() / k;
     if x.len() != rows * k {
         return Err(format!(
-            "AMX linear: input of {} values for depth {k}",
+            "bf16 linear: input of {} values for depth {k}",
             x.len()
         ));
     }
@@ -432,13 +569,21 @@ mod tests {
     }
 
     #[test]
-    fn amx_linear_matches_f64_products_to_bf16_precision() {
+    fn bf16_linear_matches_f64_products_to_bf16_precision() {
         if !available() {
-            eprintln!("no AMX-BF16 here: the tile path is not exercised");
+            eprintln!("no bf16 kernel here (AMX-BF16 or AVX-512 BF16): not exercised");
             return;
         }
-        // Odd sizes: rows, k and n not multiples of the tiles; PyTorch layout.
-        for (rows, k, n, threads) in [(65, 384, 1152, 1), (130, 384, 384, 2), (7, 40, 19, 3)] {
+        // Odd sizes: rows, k and n not multiples of the tiles (an odd depth, a last column
+        // block of one 16-column half, of both halves partly); PyTorch layout.
+        for (rows, k, n, threads) in [
+            (65, 384, 1152, 1),
+            (130, 384, 384, 2),
+            (7, 40, 19, 3),
+            (9, 33, 13, 1),
+            (65, 65, 64, 2),
+            (40, 64, 45, 1),
+        ] {
             let x: Vec<f32> = (0..rows * k)
                 .map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0)
                 .collect();
@@ -478,7 +623,8 @@ mod tests {
         let wt: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 - 2.0).collect();
         // Transposed layout `[k × n]`.
         let p = PackedBf16::pack(&wt, k, n, n, 1).unwrap();
-        let mut got = vec![0f32; rows * n];
+        // NaN: an output the kernel leaves unwritten fails.
+        let mut got = vec![f32::NAN; rows * n];
         linear(&mut got, &x, &p, false, 1).unwrap();
         for r in 0..rows {
             for j in 0..n {

@@ -392,7 +392,7 @@ pub(crate) enum Weight<'a> {
     Torch(&'a [f32]),
     /// `wᵀ[in × out]`.
     Transposed(&'a [f32]),
-    /// Rounded to bf16 and packed for AMX tiles ([`crate::amx`]); the product then runs in
+    /// Rounded to bf16 and packed for the bf16 kernels ([`crate::amx`]); the product then runs in
     /// bf16 with f32 sums.
     Bf16(&'a crate::amx::PackedBf16),
     /// Packed in f32 panels for the AVX2 kernel ([`crate::panels`]), with the transpose for
@@ -541,7 +541,7 @@ fn scatter_heads(out: &mut [f32], per: &[Vec<f32>], (n, c): (usize, usize), head
     }
 }
 
-/// One head's `softmax(scale · Q Kᵀ) V` with both products in bf16 on AMX tiles: `q`, `k`,
+/// One head's `softmax(scale · Q Kᵀ) V` with both products in bf16 ([`crate::amx`]): `q`, `k`,
 /// `v` hold `n` rows of `hd` values `rs` apart; returns `[n × hd]`. Kᵀ and V are packed per
 /// call (O(n·hd), against O(n²·hd) for the products).
 fn attention_head_bf16(
@@ -602,7 +602,7 @@ pub(crate) struct BlockParams<'a> {
     pub ls2: &'a [f32],
     pub eps: f32,
     pub heads: usize,
-    /// The attention's two products in bf16 on AMX tiles (where available).
+    /// The attention's two products in bf16 (where available: [`crate::amx`]).
     pub attn_bf16: bool,
 }
 
@@ -812,7 +812,7 @@ fn unpad_out(dst: &mut [f32], acc: &[f32], (b, h, w): (usize, usize, usize), rel
     }
 }
 
-/// A 3×3 convolution's weight `[out × cin × 3 × 3]` as three bf16 AMX operands, one per kernel
+/// A 3×3 convolution's weight `[out × cin × 3 × 3]` as three bf16 operands, one per kernel
 /// row `ky`, each `(3·cin) × out` in the `(kx, in)` order of [`conv3x3`]'s padded rows.
 pub(crate) fn pack_conv3x3(
     weight: &[f32],
@@ -836,7 +836,7 @@ pub(crate) fn pack_conv3x3(
     Some([pack(0)?, pack(1)?, pack(2)?])
 }
 
-/// [`conv3x3`] with its three products in bf16 on AMX tiles (`w` from [`pack_conv3x3`]):
+/// [`conv3x3`] with its three products in bf16 ([`crate::amx`]; `w` from [`pack_conv3x3`]):
 /// the padded copy is made in bf16, and each kernel row's product reads its overlapping rows
 /// in place (values past a row's `3·cin` meet zero weights).
 pub(crate) fn conv3x3_bf16(

@@ -76,11 +76,72 @@ fn conv1x1(x: &Tensor, w: &Tensor, bias: &Tensor) -> Result<Tensor> {
     Ok(y.reshape((b, h, wd, out))?)
 }
 
-/// Upsamples a pixel-major patch grid `(B, rows, cols, C)` to `(B, H, W, C)`.
-fn upsample_nhwc(x: &Tensor, rm: &Tensor, cm: &Tensor) -> Result<Tensor> {
+/// Upsamples a pixel-major patch grid `(B, rows, cols, C)` to `(B, H, W, C)`; with `direct`
+/// (inference on f32 CPU tensors) in one pass over the output ([`upsample_nhwc_direct`]).
+fn upsample_nhwc(x: &Tensor, rm: &Tensor, cm: &Tensor, direct: bool) -> Result<Tensor> {
+    let cpu_f32 = |t: &Tensor| !t.track_op() && t.device().is_cpu() && t.dtype() == DType::F32;
+    if direct && [x, rm, cm].into_iter().all(cpu_f32) {
+        let (b, rows, cols, c) = x.dims4()?;
+        let (big_h, big_w) = (rm.dim(0)?, cm.dim(0)?);
+        let x = x.contiguous()?;
+        let guards = [&x, rm, cm].map(|t| t.storage_and_layout());
+        if let Some(s) = fused::cpu_f32_slices(&guards) {
+            if rm.dim(1)? == rows && cm.dim(1)? == cols {
+                let up = upsample_nhwc_direct(s[0], (b, rows, cols, c), s[1], big_h, s[2], big_w);
+                drop(guards);
+                return Ok(Tensor::from_vec(up, (b, big_h, big_w, c), x.device())?);
+            }
+        }
+    }
     // The patch grids are small: resample in NCHW, then one copy back to pixel-major.
     let up = interp::resample_nchw(&x.permute((0, 3, 1, 2))?.contiguous()?, rm, cm)?;
     Ok(up.permute((0, 2, 3, 1))?.contiguous()?)
+}
+
+/// `out[b, Y, X, :] = Σ_r rm[Y, r] · Σ_c cm[X, c] · x[b, r, c, :]` for pixel-major `x[B ×
+/// rows × cols × C]` and dense weights `rm[H × rows]`, `cm[W × cols]`, as
+/// `interp::resample_nchw` sums them (columns first) without its transposes and copies of
+/// the full-size result: the columns pass makes the small `B × rows × W × C`, the rows pass
+/// writes each output row once, skipping zero weights (bilinear has two per row).
+fn upsample_nhwc_direct(
+    x: &[f32],
+    (b, rows, cols, c): (usize, usize, usize, usize),
+    rm: &[f32],
+    big_h: usize,
+    cm: &[f32],
+    big_w: usize,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut t = vec![0f32; b * rows * big_w * c];
+    for (bi, tb) in t.chunks_mut(rows * big_w * c).enumerate() {
+        for (r, tr) in tb.chunks_mut(big_w * c).enumerate() {
+            let xr = &x[(bi * rows + r) * cols * c..][..cols * c];
+            for (xo, to) in tr.chunks_mut(c).enumerate() {
+                for (ci, &wt) in cm[xo * cols..][..cols].iter().enumerate() {
+                    if wt != 0.0 {
+                        for (d, v) in to.iter_mut().zip(&xr[ci * c..][..c]) {
+                            *d += wt * v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut out = vec![0f32; b * big_h * big_w * c];
+    out.par_chunks_mut(big_w * c)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (bi, y) = (row / big_h, row % big_h);
+            for (r, &wt) in rm[y * rows..][..rows].iter().enumerate() {
+                if wt != 0.0 {
+                    let src = &t[(bi * rows + r) * big_w * c..][..big_w * c];
+                    for (d, v) in dst.iter_mut().zip(src) {
+                        *d += wt * v;
+                    }
+                }
+            }
+        });
+    out
 }
 
 /// The segmentation head.
@@ -95,7 +156,7 @@ pub(crate) struct Decoder {
     cls_b: Tensor,
     /// Whether inference on the CPU runs the convolutions through [`fused::conv3x3`].
     fused: bool,
-    /// Whether those run in bf16 on AMX tiles ([`fused::conv3x3_bf16`]) where available.
+    /// Whether those run in bf16 ([`fused::conv3x3_bf16`]) where available.
     bf16: bool,
     /// stem1, stem2 and fuse packed for the bf16 path, made at its first use.
     packed: std::sync::OnceLock<Option<[[crate::amx::PackedBf16; 3]; 3]>>,
@@ -125,7 +186,7 @@ impl Decoder {
         })
     }
 
-    /// Runs the convolutions in bf16 on AMX tiles where the CPU has them (inference only).
+    /// Runs the convolutions in bf16 where the CPU can (AMX or AVX-512 BF16; inference only).
     pub(crate) fn set_bf16_products(&mut self, on: bool) {
         self.bf16 = on;
     }
@@ -230,8 +291,8 @@ impl Decoder {
         let dev = f.device();
         let rm = interp::matrix(interp::bilinear_weights(h, rows), h, rows, dev)?;
         let cm = interp::matrix(interp::bilinear_weights(w, cols), w, cols, dev)?;
-        let up_f = upsample_nhwc(&f, &rm, &cm)?;
-        let up_pl = upsample_nhwc(&pl, &rm, &cm)?;
+        let up_f = upsample_nhwc(&f, &rm, &cm, self.fused)?;
+        let up_pl = upsample_nhwc(&pl, &rm, &cm, self.fused)?;
         let img = image.permute((0, 2, 3, 1))?.contiguous()?;
         let x = match self.fused_convs(&up_f, &img)? {
             Some(x) => x,
@@ -271,6 +332,21 @@ mod tests {
             .unwrap()
             .broadcast_add(&b.reshape((1, out, 1, 1)).unwrap())
             .unwrap()
+    }
+
+    #[test]
+    fn direct_upsampling_is_the_matrix_products() {
+        let dev = Device::Cpu;
+        // Batch 2, non-square grid and output, channels not a multiple of the vector width.
+        let (b, rows, cols, c, big_h, big_w) = (2, 3, 5, 7, 11, 13);
+        let x = Tensor::randn(0f32, 1.0, (b, rows, cols, c), &dev).unwrap();
+        let rm = interp::matrix(interp::bilinear_weights(big_h, rows), big_h, rows, &dev).unwrap();
+        let cm = interp::matrix(interp::bilinear_weights(big_w, cols), big_w, cols, &dev).unwrap();
+        let want = upsample_nhwc(&x, &rm, &cm, false).unwrap();
+        let got = upsample_nhwc(&x, &rm, &cm, true).unwrap();
+        assert_eq!(got.dims(), &[b, big_h, big_w, c]);
+        let diff = crate::tests::max_abs_diff(&got, &want);
+        assert!(diff < 1e-6, "{diff}");
     }
 
     #[test]
@@ -334,7 +410,7 @@ mod tests {
             false
         )
         .is_err());
-        // The bf16 AMX path: the same convolution to bf16 precision.
+        // The bf16 path: the same convolution to bf16 precision.
         if crate::amx::available() {
             let wv = wt.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let packed = fused::pack_conv3x3(&wv, c1 + c2, out).unwrap();

@@ -147,9 +147,9 @@ impl Segmenter {
         self.cfg.classes.save_toml(dir.join("classes.toml"))
     }
 
-    /// Runs the backbone's products in bf16 on Intel AMX tiles where the CPU has them
-    /// ([`Vit::set_bf16_products`]); returns whether they will (false without AMX, when
-    /// nothing changes). Off by default.
+    /// Runs the backbone's products and the decoder's convolutions in bf16 where the CPU can
+    /// (Intel AMX tiles or AVX-512 BF16: [`Vit::set_bf16_products`]); returns whether they
+    /// will (false without either, when nothing changes). Off by default.
     pub fn set_bf16_products(&mut self, on: bool) -> bool {
         self.vit.set_bf16_products(on);
         self.decoder.set_bf16_products(on);

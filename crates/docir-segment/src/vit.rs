@@ -485,18 +485,24 @@ impl Vit {
         self
     }
 
-    /// Whether the fused CPU path runs the blocks' four products (qkv, proj, fc1, fc2) in
-    /// bf16 on Intel AMX tiles (f32 sums) when the CPU has them. Off by default: inputs
-    /// rounded to bf16 move the outputs by about 1e-2 relative, so the reference tests stay
-    /// f32; a segmenter's ids are rarely affected (`bench_vit --bf16` measures the agreement).
-    /// Without AMX ([`Vit::bf16_available`]) this changes nothing.
+    /// Whether the fused CPU path runs the blocks' four products (qkv, proj, fc1, fc2) and
+    /// the attention in bf16 (f32 sums) where the CPU can: on Intel AMX tiles, or with
+    /// AVX-512 BF16 dot products (AMD Zen 4 and later, Intel Cooper Lake). Off by default:
+    /// inputs rounded to bf16 move the outputs by about 1e-2 relative, so the reference tests
+    /// stay f32; a segmenter's ids are rarely affected (`bench_vit --bf16` measures the
+    /// agreement). Without either ([`Vit::bf16_available`]) this changes nothing.
     pub fn set_bf16_products(&mut self, on: bool) {
         self.bf16 = on;
     }
 
-    /// Whether this CPU and OS run the bf16 products on AMX tiles.
+    /// Whether this CPU and OS run the bf16 products (AMX tiles or AVX-512 BF16).
     pub fn bf16_available() -> bool {
         crate::amx::available()
+    }
+
+    /// The bf16 kernel this CPU runs: `"amx"`, `"avx512_bf16"`, or `None` (f32 only).
+    pub fn bf16_kernel() -> Option<&'static str> {
+        crate::amx::kernel_name()
     }
 
     /// The configuration.
