@@ -154,14 +154,13 @@ impl PackedBf16 {
         for nb in 0..np / TILE_ROWS {
             for kb in 0..kp / TILE_K {
                 let t = &mut data[(nb * (kp / TILE_K) + kb) * tile..][..tile];
-                for r in 0..TILE_ROWS {
-                    for j in 0..TILE_ROWS {
-                        for h in 0..2 {
-                            let (i, col) = (kb * TILE_K + 2 * r + h, nb * TILE_ROWS + j);
-                            if i < k && col < n {
-                                t[r * TILE_K + 2 * j + h] = bf16(w[i * rs + col * cs]);
-                            }
-                        }
+                // Column by column, so a column's inputs are read in order (contiguous for
+                // PyTorch's layout and for the attention's K); the tile is 1 KiB.
+                for j in 0..TILE_ROWS.min(n.saturating_sub(nb * TILE_ROWS)) {
+                    let col = nb * TILE_ROWS + j;
+                    for d in 0..TILE_K.min(k.saturating_sub(kb * TILE_K)) {
+                        let i = kb * TILE_K + d;
+                        t[(d / 2) * TILE_K + 2 * j + d % 2] = bf16(w[i * rs + col * cs]);
                     }
                 }
             }

@@ -489,16 +489,21 @@ fn attention(
     if qkv.len() < b * n * 3 * c || out.len() < b * n * c {
         return Err(extent_error("attention"));
     }
-    let per: Vec<candle_core::Result<Vec<f32>>> = (0..b * heads)
-        .into_par_iter()
-        .map(|job| {
-            if bf16 {
-                let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
-                return attention_head_bf16(q, k, v, n, hd, 3 * c, scale);
-            }
-            head_forward(qkv, job, (n, c), heads).map(|(o, _)| o)
-        })
-        .collect();
+    let head = |job: usize| {
+        if bf16 {
+            let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
+            return attention_head_bf16(q, k, v, n, hd, 3 * c, scale);
+        }
+        head_forward(qkv, job, (n, c), heads).map(|(o, _)| o)
+    };
+    // On one thread the heads run on the caller's: a segmenter per camera view runs each on
+    // its own thread, and handing the heads to rayon's single worker would queue both views'
+    // heads behind each other.
+    let per: Vec<candle_core::Result<Vec<f32>>> = if candle_core::utils::get_num_threads() <= 1 {
+        (0..b * heads).map(head).collect()
+    } else {
+        (0..b * heads).into_par_iter().map(head).collect()
+    };
     let per = per.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
     scatter_heads(out, &per, (n, c), heads);
     Ok(())

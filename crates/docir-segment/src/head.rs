@@ -128,19 +128,23 @@ fn upsample_nhwc_direct(
         }
     }
     let mut out = vec![0f32; b * big_h * big_w * c];
-    out.par_chunks_mut(big_w * c)
-        .enumerate()
-        .for_each(|(row, dst)| {
-            let (bi, y) = (row / big_h, row % big_h);
-            for (r, &wt) in rm[y * rows..][..rows].iter().enumerate() {
-                if wt != 0.0 {
-                    let src = &t[(bi * rows + r) * big_w * c..][..big_w * c];
-                    for (d, v) in dst.iter_mut().zip(src) {
-                        *d += wt * v;
-                    }
+    let row = |(row, dst): (usize, &mut [f32])| {
+        let (bi, y) = (row / big_h, row % big_h);
+        for (r, &wt) in rm[y * rows..][..rows].iter().enumerate() {
+            if wt != 0.0 {
+                let src = &t[(bi * rows + r) * big_w * c..][..big_w * c];
+                for (d, v) in dst.iter_mut().zip(src) {
+                    *d += wt * v;
                 }
             }
-        });
+        }
+    };
+    // On one thread on the caller's (a segmenter per view runs on its own thread).
+    if candle_core::utils::get_num_threads() <= 1 {
+        out.chunks_mut(big_w * c).enumerate().for_each(row);
+    } else {
+        out.par_chunks_mut(big_w * c).enumerate().for_each(row);
+    }
     out
 }
 
