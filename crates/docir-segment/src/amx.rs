@@ -357,10 +357,10 @@ unsafe fn block_avx512(
                 for p in 0..pairs {
                     let v0: __m512bh =
                         core::mem::transmute(_mm512_loadu_si512(b0.add(p * 32).cast()));
-                    for r in 0..R {
+                    for (r, s) in s0.iter_mut().enumerate() {
                         let pair = ap.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
                         let x: __m512bh = core::mem::transmute(_mm512_set1_epi32(pair));
-                        s0[r] = _mm512_dpbf16_ps(s0[r], x, v0);
+                        *s = _mm512_dpbf16_ps(*s, x, v0);
                     }
                 }
             }
