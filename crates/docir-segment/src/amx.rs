@@ -634,6 +634,38 @@ mod tests {
     }
 
     #[test]
+    fn packing_is_the_same_for_every_layout() {
+        // W[i][j] for depth k = 45 and 37 outputs (partial tiles on both axes).
+        let (k, n) = (45, 37);
+        let v = |i: usize, j: usize| ((i * 31 + j * 17) % 23) as f32 / 7.0 - 1.5;
+        let torch: Vec<f32> = (0..n * k).map(|x| v(x % k, x / k)).collect();
+        let transposed: Vec<f32> = (0..k * n).map(|x| v(x / n, x % n)).collect();
+        // Neither axis contiguous: W[i][j] at 2i + 3kj (the element-by-element path).
+        let mut strided = vec![f32::NAN; 3 * k * n];
+        for i in 0..k {
+            for j in 0..n {
+                strided[2 * i + 3 * k * j] = v(i, j);
+            }
+        }
+        let a = PackedBf16::pack(&torch, k, n, 1, k).unwrap();
+        let b = PackedBf16::pack(&transposed, k, n, n, 1).unwrap();
+        let c = PackedBf16::pack(&strided, k, n, 2, 3 * k).unwrap();
+        assert_eq!(a.data, b.data);
+        assert_eq!(a.data, c.data);
+        // Where each value lands: tile (column block, 32-deep step), row = pair, column pair.
+        for i in 0..k {
+            for j in 0..n {
+                let t = a.tile(j / TILE_ROWS, i / TILE_K);
+                let d = i % TILE_K;
+                assert_eq!(
+                    t[(d / 2) * TILE_K + 2 * (j % TILE_ROWS) + d % 2],
+                    bf16(v(i, j))
+                );
+            }
+        }
+    }
+
+    #[test]
     fn bad_extents_are_errors() {
         let p = PackedBf16::pack(&[0.0; 6], 2, 3, 1, 2).unwrap();
         assert!(PackedBf16::pack(&[0.0; 5], 2, 3, 1, 2).is_none());

@@ -562,7 +562,8 @@ impl Avx2Fma {
 pub enum Simd {
     /// 16-float registers: the general kernel and the fused first-layer forward.
     Avx512(Avx512),
-    /// 8-float registers: the general kernel (same sums as AVX-512, bit for bit).
+    /// 8-float registers: the general kernel (same sums as AVX-512, bit for bit, also where
+    /// overlapping rows are added onto the output: the input gradient).
     Avx2(Avx2Fma),
 }
 
@@ -786,6 +787,60 @@ fn tile_rows_pass<const R: usize, const V: usize>(
 ) {
     #[cfg(target_arch = "x86_64")]
     if let Some(Simd::Avx2(_)) = fast {
+        if epi.accumulate && out.init {
+            // Added onto `out`, whose rows may overlap (the input gradient's windows; a
+            // forward's output, which may start uninitialised, has distinct rows): every
+            // vector of a tile of rows into a scratch block, then added row by row, each row's
+            // vectors in order, as the AVX-512 kernel stores them; so an element that several
+            // rows reach gets their sums in the same order on both kernels, bit for bit.
+            let mut tmp = [0f32; AVX2_ROWS * 4 * LANES];
+            let plain = Epilogue {
+                bias: None,
+                relu: false,
+                accumulate: false,
+            };
+            let zero_relu = |y: f32| if epi.relu { y.max(0.0) } else { y };
+            for (ta, to) in rows_a.chunks(AVX2_ROWS).zip(rows_out.chunks(AVX2_ROWS)) {
+                let nr = ta.len();
+                let ra: [usize; AVX2_ROWS] = core::array::from_fn(|r| ta[r.min(nr - 1)]);
+                for v in 0..V {
+                    let rt: [usize; AVX2_ROWS] = core::array::from_fn(|r| (r * V + v) * LANES);
+                    // SAFETY: `fast` holds an [`Avx2Fma`], which only run-time detection
+                    // makes; `tiles` checked every a/b offset of the group's V vectors (this
+                    // is vector v of them); `tmp` holds AVX2_ROWS rows of V ≤ 4 vectors, and
+                    // row r's vector v is at (r·V + v)·16.
+                    unsafe {
+                        avx2::micro::<AVX2_ROWS>(
+                            a.as_ptr(),
+                            &ra,
+                            steps,
+                            b[v * LANES..].as_ptr(),
+                            b_stride,
+                            tmp.as_mut_ptr(),
+                            &rt,
+                            AVX2_ROWS,
+                            plain,
+                        );
+                    }
+                }
+                let o = out.as_slice();
+                for (r, &row) in to.iter().enumerate() {
+                    for v in 0..V {
+                        let dst = &mut o[row + col + v * LANES..][..LANES];
+                        let src = &tmp[(r * V + v) * LANES..][..LANES];
+                        for (l, (d, &y)) in dst.iter_mut().zip(src).enumerate() {
+                            // The AVX-512 kernel's order: (sum + bias) + out, then ReLU.
+                            let y = match epi.bias {
+                                Some(bias) => y + bias[v * LANES + l],
+                                None => y,
+                            };
+                            *d = zero_relu(y + *d);
+                        }
+                    }
+                }
+            }
+            return;
+        }
         // One vector at a time: sixteen registers hold one vector's tile of rows.
         for v in 0..V {
             let e = Epilogue {
