@@ -640,7 +640,7 @@ mod tests {
         let v = |i: usize, j: usize| ((i * 31 + j * 17) % 23) as f32 / 7.0 - 1.5;
         let torch: Vec<f32> = (0..n * k).map(|x| v(x % k, x / k)).collect();
         let transposed: Vec<f32> = (0..k * n).map(|x| v(x / n, x % n)).collect();
-        // Neither axis contiguous: W[i][j] at 2i + 3kj (the element-by-element path).
+        // Neither axis contiguous: W[i][j] at 2i + 3kj.
         let mut strided = vec![f32::NAN; 3 * k * n];
         for i in 0..k {
             for j in 0..n {
