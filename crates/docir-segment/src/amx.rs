@@ -326,7 +326,7 @@ unsafe fn block_avx512(
     let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
     // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
     let pairs = w.k.div_ceil(2);
-    let lanes = |n: usize| -> __mmask16 { (((1u32 << n.min(16)) - 1) & 0xFFFF) as __mmask16 };
+    let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
     let (m0, m1) = (lanes(nc), lanes(nc.saturating_sub(TILE_ROWS)));
     // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32` values lie
     // inside `data` (`kp · np` values), and `pairs ≤ kp / 2`; every A read is the pair at
@@ -452,7 +452,12 @@ pub(crate) fn matmul(
                     core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
                 };
             }
-            let mut c = vec![0f32; BLOCK * BLOCK];
+            // The tiles' scratch block for partial blocks (the AVX-512 kernel stores in place).
+            let mut c = if amx {
+                vec![0f32; BLOCK * BLOCK]
+            } else {
+                Vec::new()
+            };
             let row0 = task * per_task * BLOCK;
             let task_rows = out.len() / n;
             for rb in (0..task_rows).step_by(BLOCK) {
