@@ -139,33 +139,168 @@ fn bf16(x: f32) -> u16 {
     }) as u16
 }
 
+/// Rounds 16 f32 lanes to bf16 as [`bf16`] does, each result in its lane's low 16 bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn bf16_lanes(v: core::arch::x86_64::__m512) -> core::arch::x86_64::__m512i {
+    use core::arch::x86_64::*;
+    let b = _mm512_castps_si512(v);
+    let high = _mm512_srli_epi32::<16>(b);
+    let lsb = _mm512_and_si512(high, _mm512_set1_epi32(1));
+    let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
+        _mm512_add_epi32(b, _mm512_set1_epi32(0x7FFF)),
+        lsb,
+    ));
+    let nan = _mm512_or_si512(high, _mm512_set1_epi32(0x40));
+    let is_nan = _mm512_cmpgt_epu32_mask(
+        _mm512_and_si512(b, _mm512_set1_epi32(0x7FFF_FFFF)),
+        _mm512_set1_epi32(0x7F80_0000),
+    );
+    _mm512_mask_blend_epi32(is_nan, rounded, nan)
+}
+
+/// Tile rows `0..pairs` of the whole 16-column tile with `w[i][j]` for `i` from `i0`, `j`
+/// from `j0`, at `w[i · rs + j · cs]` (`rs == 1` or `cs == 1`): row `p` is the 16 columns'
+/// `(w[i0 + 2p][j], w[i0 + 2p + 1][j])`, rounded as [`bf16`].
+///
+/// # Safety
+/// AVX-512F and BW; `t` is a tile (`16 · 32` values); `rs == 1` or `cs == 1`; every
+/// `(i0 + d) · rs + (j0 + j) · cs` for `d < 2 · pairs`, `j < 16` is inside `w`, whose length
+/// fits in an `i32`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn pack_tile_pairs(
+    t: &mut [u16],
+    w: &[f32],
+    (i0, j0): (usize, usize),
+    rs: usize,
+    cs: usize,
+    pairs: usize,
+) {
+    use core::arch::x86_64::*;
+    debug_assert!(t.len() >= TILE_ROWS * TILE_K && pairs <= TILE_ROWS);
+    // SAFETY: the reads are the values the contract makes valid; the stores are tile row
+    // `p < 16` (64 bytes at `32 p`), inside `t`.
+    unsafe {
+        let base = w.as_ptr();
+        let out = t.as_mut_ptr();
+        if cs == 1 {
+            // The two rows' 16 columns are contiguous: the first row's values in the low
+            // halves of the 32-bit lanes, the second's in the high.
+            for p in 0..pairs {
+                let r0 = base.add((i0 + 2 * p) * rs + j0);
+                let lo = bf16_lanes(_mm512_loadu_ps(r0));
+                let hi = bf16_lanes(_mm512_loadu_ps(r0.add(rs)));
+                let row = _mm512_or_si512(lo, _mm512_slli_epi32::<16>(hi));
+                _mm512_storeu_si512(out.add(p * TILE_K).cast(), row);
+            }
+        } else {
+            // Each column's pair of depths is contiguous: gathered as one 64-bit value per
+            // column, eight columns per gather, then narrowed to bf16 in place.
+            let cols = |j: i32| {
+                _mm256_mullo_epi32(
+                    _mm256_add_epi32(
+                        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                        _mm256_set1_epi32(j),
+                    ),
+                    _mm256_set1_epi32(cs as i32),
+                )
+            };
+            let (c0, c1) = (cols(j0 as i32), cols(j0 as i32 + 8));
+            for p in 0..pairs {
+                let at = _mm256_set1_epi32((i0 + 2 * p) as i32);
+                let g0 = _mm512_i32gather_epi64::<4>(_mm256_add_epi32(c0, at), base.cast());
+                let g1 = _mm512_i32gather_epi64::<4>(_mm256_add_epi32(c1, at), base.cast());
+                let v0 = _mm512_cvtepi32_epi16(bf16_lanes(_mm512_castsi512_ps(g0)));
+                let v1 = _mm512_cvtepi32_epi16(bf16_lanes(_mm512_castsi512_ps(g1)));
+                let row = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(v0), v1);
+                _mm512_storeu_si512(out.add(p * TILE_K).cast(), row);
+            }
+        }
+    }
+}
+
 impl PackedBf16 {
     /// Packs `w` given as `w[i][j]` at `w[i · rs + j · cs]` for `i < k` (input), `j < n`
     /// (output): PyTorch's `[out × in]` is `rs = 1, cs = in`; a transpose `[in × out]` is
     /// `rs = out, cs = 1`. `None` if `w` is too short.
     pub(crate) fn pack(w: &[f32], k: usize, n: usize, rs: usize, cs: usize) -> Option<Self> {
+        Self::pack_into(w, k, n, rs, cs, Vec::new())
+    }
+
+    /// [`Self::pack`] into `data`'s allocation, whatever it holds: every value of a whole tile
+    /// is written, and partial tiles are zeroed first (the attention packs K and V per head
+    /// into reused buffers, [`crate::scratch`]). [`Self::into_data`] gives it back.
+    pub(crate) fn pack_into(
+        w: &[f32],
+        k: usize,
+        n: usize,
+        rs: usize,
+        cs: usize,
+        mut data: Vec<u16>,
+    ) -> Option<Self> {
         if k == 0 || n == 0 || w.len() <= (k - 1) * rs + (n - 1) * cs {
             return None;
         }
         let kp = k.div_ceil(TILE_K) * TILE_K;
         let np = n.div_ceil(BLOCK) * BLOCK;
         let tile = TILE_ROWS * TILE_K;
-        let mut data = vec![0u16; kp * np];
+        if data.len() >= kp * np {
+            data.truncate(kp * np);
+        } else {
+            data.clear();
+            data.resize(kp * np, 0);
+        }
+        // Whether the whole pairs of whole 16-column tiles go through `pack_tile_pairs`: with
+        // AVX-512 (every bf16 CPU here has it) and one of the two layouts with a contiguous
+        // axis (the attention packs K and V per head, per call).
+        #[cfg(target_arch = "x86_64")]
+        let wide = available() && (rs == 1 || cs == 1) && i32::try_from(w.len()).is_ok();
         for nb in 0..np / TILE_ROWS {
+            let cols = TILE_ROWS.min(n.saturating_sub(nb * TILE_ROWS));
             for kb in 0..kp / TILE_K {
                 let t = &mut data[(nb * (kp / TILE_K) + kb) * tile..][..tile];
+                let depth = TILE_K.min(k.saturating_sub(kb * TILE_K));
+                let (i0, j0) = (kb * TILE_K, nb * TILE_ROWS);
+                if cols < TILE_ROWS || depth < TILE_K {
+                    t.fill(0);
+                }
+                #[cfg(target_arch = "x86_64")]
+                let from = if wide && cols == TILE_ROWS {
+                    let from = depth / 2 * 2;
+                    // SAFETY: AVX-512F and BW (checked by `available`); rows i0..i0 + from
+                    // and columns j0..j0 + 16 exist (i < k, j < n), so every value read
+                    // lies at most at `(k - 1)·rs + (n - 1)·cs`, inside `w` (checked above),
+                    // whose length fits the gathers' 32-bit indices.
+                    unsafe { pack_tile_pairs(t, w, (i0, j0), rs, cs, from / 2) };
+                    from
+                } else {
+                    0
+                };
+                #[cfg(not(target_arch = "x86_64"))]
+                let from = 0;
                 // Column by column, so a column's inputs are read in order (contiguous for
                 // PyTorch's layout and for the attention's K); the tile is 1 KiB.
-                for j in 0..TILE_ROWS.min(n.saturating_sub(nb * TILE_ROWS)) {
-                    let col = nb * TILE_ROWS + j;
-                    for d in 0..TILE_K.min(k.saturating_sub(kb * TILE_K)) {
-                        let i = kb * TILE_K + d;
+                for j in 0..cols {
+                    let col = j0 + j;
+                    for d in from..depth {
+                        let i = i0 + d;
                         t[(d / 2) * TILE_K + 2 * j + d % 2] = bf16(w[i * rs + col * cs]);
                     }
                 }
             }
         }
         Some(Self { k, n, kp, np, data })
+    }
+
+    /// How many values a packed `k × n` weight holds (its tiles' padding included).
+    pub(crate) fn packed_len(k: usize, n: usize) -> usize {
+        k.div_ceil(TILE_K) * TILE_K * n.div_ceil(BLOCK) * BLOCK
+    }
+
+    /// The packed values' buffer, for reuse ([`Self::pack_into`]).
+    pub(crate) fn into_data(self) -> Vec<u16> {
+        self.data
     }
 
     /// Input width.
@@ -294,17 +429,17 @@ unsafe fn block_32x32(
 }
 
 /// `C[nr × nc] (+)= a · B` for one 32-column block `nb` of `w` with AVX-512 BF16 dot
-/// products (no tiles): 8 rows × 32 columns at a time in 16 accumulators; per pair of
+/// products (no tiles): up to 8 rows × 32 columns at a time in 16 accumulators; per pair of
 /// depths, each row's two bf16 values broadcast as one 32-bit lane and one `vdpbf16ps` per
 /// 16-column half (a B tile row: 16 columns of pairs). Unlike the tiles it computes only
-/// the rows (in eights) and 16-column halves that exist, to the weight's depth `k` (rounded
-/// up to a pair) rather than the padded one, and writes `C` in place with masked stores.
+/// the rows and 16-column halves that exist (a last group of fewer than 8 rows is its own
+/// kernel: a 65-token image is 65 rows, not 72), to the weight's depth `k` (rounded up to a
+/// pair) rather than the padded one, and writes `C` in place with masked stores.
 ///
 /// # Safety
 /// The CPU has AVX-512F and AVX-512 BF16; `1 ≤ nr ≤ 32`, `1 ≤ nc ≤ 32`, `nb < np / 32`;
-/// `a.len() ≥ 31 · a_rs + kp` (every row of a 32-row block readable, as for
-/// [`block_32x32`]); `c` is valid for reads and writes of `nr` rows of `nc` f32 `c_rs`
-/// values apart and overlaps neither `a` nor `w`.
+/// `a.len() ≥ (nr - 1) · a_rs + kp`; `c` is valid for reads and writes of `nr` rows of `nc`
+/// f32 `c_rs` values apart and overlaps neither `a` nor `w`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
@@ -318,56 +453,145 @@ unsafe fn block_avx512(
     acc: bool,
     (nr, nc): (usize, usize),
 ) {
-    use core::arch::x86_64::*;
     const R: usize = 8;
-    debug_assert!(a.len() >= (BLOCK - 1) * a_rs + w.kp && (1..=BLOCK).contains(&nr));
+    debug_assert!(nr >= 1 && a.len() >= (nr - 1) * a_rs + w.kp && nr <= BLOCK);
     // Column block nb's two B tile columns, each `kp / 2` rows of 32 values (its tiles for
     // consecutive 32-deep steps are adjacent in `data`).
     let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
-    // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
-    let pairs = w.k.div_ceil(2);
-    let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
-    let (m0, m1) = (lanes(nc), lanes(nc.saturating_sub(TILE_ROWS)));
-    // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32` values lie
-    // inside `data` (`kp · np` values), and `pairs ≤ kp / 2`; every A read is the pair at
-    // `r · a_rs + 2p` for r < 32, 2p + 1 < kp, inside `a` by the contract; C is read and
-    // written only at rows < nr and, through the masks, columns < nc.
-    unsafe {
-        let b0 = w.data.as_ptr().add(2 * nb * col);
-        let b1 = w.data.as_ptr().add((2 * nb + 1) * col);
-        let two = nc > TILE_ROWS;
-        for g in 0..nr.div_ceil(R) {
-            let ap = a.as_ptr().add(g * R * a_rs);
-            let mut s0 = [_mm512_setzero_ps(); R];
-            let mut s1 = [_mm512_setzero_ps(); R];
-            if two {
-                for p in 0..pairs {
+    let g = RowGroup {
+        a_rs,
+        // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32` values
+        // lie inside `data` (`kp · np` values).
+        b: unsafe {
+            [
+                w.data.as_ptr().add(2 * nb * col),
+                w.data.as_ptr().add((2 * nb + 1) * col),
+            ]
+        },
+        // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
+        pairs: w.k.div_ceil(2),
+        c_rs,
+        acc,
+        nc,
+    };
+    for r0 in (0..nr).step_by(R) {
+        // SAFETY: rows r0.. of `a` start at `r0 · a_rs`, inside `a` (r0 < nr); the group's
+        // rows (< nr - r0) and `pairs ≤ kp / 2` stay inside `a` by the contract; `c` at row
+        // r0 keeps the contract's extent for the group's rows.
+        unsafe {
+            let ap = a.as_ptr().add(r0 * a_rs);
+            let cp = c.add(r0 * c_rs);
+            match nr - r0 {
+                1 => g.run::<1, 4>(ap, cp),
+                2 => g.run::<2, 4>(ap, cp),
+                3 => g.run::<3, 2>(ap, cp),
+                4 => g.run::<4, 2>(ap, cp),
+                5 => g.run::<5, 1>(ap, cp),
+                6 => g.run::<6, 1>(ap, cp),
+                7 => g.run::<7, 1>(ap, cp),
+                _ => g.run::<R, 1>(ap, cp),
+            }
+        }
+    }
+}
+
+/// One 32-column block's operands for [`block_avx512`]'s row groups.
+#[cfg(target_arch = "x86_64")]
+struct RowGroup {
+    a_rs: usize,
+    /// The block's two B tile columns (16 output columns each).
+    b: [*const u16; 2],
+    pairs: usize,
+    c_rs: usize,
+    acc: bool,
+    /// Output columns that exist (1..=32): the second half is skipped at 16 or fewer.
+    nc: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RowGroup {
+    /// `C[N × nc] (+)= A[N rows from a] · B` in `2N · CH` accumulators: `CH` chains over the
+    /// pairs (pair `p` into chain `p % CH`, summed at the end), so that few rows still have
+    /// enough independent dot products in flight to hide `vdpbf16ps`'s latency.
+    ///
+    /// # Safety
+    /// As [`block_avx512`] for `N` rows from `a` (`a_rs` apart, `pairs` pairs each readable)
+    /// and `c` (`c_rs` apart).
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn run<const N: usize, const CH: usize>(&self, a: *const u16, c: *mut f32) {
+        use core::arch::x86_64::*;
+        let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as __mmask16 };
+        let (m0, m1) = (lanes(self.nc), lanes(self.nc.saturating_sub(TILE_ROWS)));
+        let mut s0 = [[_mm512_setzero_ps(); CH]; N];
+        let mut s1 = [[_mm512_setzero_ps(); CH]; N];
+        let two = self.nc > TILE_ROWS;
+        // SAFETY: every A read is the pair at `r · a_rs + 2p` for r < N, p < pairs, and every
+        // B read the 32 values at `p · 32` of a column, inside their extents by the contract;
+        // C is read and written only at rows < N and, through the masks, columns < nc.
+        unsafe {
+            // One pair into chain `ch` of every row (both halves when `TWO`).
+            #[inline(always)]
+            unsafe fn step<const N: usize, const CH: usize, const TWO: bool>(
+                a: *const u16,
+                a_rs: usize,
+                b: [*const u16; 2],
+                p: usize,
+                ch: usize,
+                s0: &mut [[__m512; CH]; N],
+                s1: &mut [[__m512; CH]; N],
+            ) {
+                // SAFETY: as the caller's block.
+                unsafe {
                     let v0: __m512bh =
-                        core::mem::transmute(_mm512_loadu_si512(b0.add(p * 32).cast()));
-                    let v1: __m512bh =
-                        core::mem::transmute(_mm512_loadu_si512(b1.add(p * 32).cast()));
-                    for r in 0..R {
-                        let pair = ap.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
+                        core::mem::transmute(_mm512_loadu_si512(b[0].add(p * 32).cast()));
+                    // One half only: the second register is never used.
+                    let v1 = if TWO {
+                        core::mem::transmute::<__m512i, __m512bh>(_mm512_loadu_si512(
+                            b[1].add(p * 32).cast(),
+                        ))
+                    } else {
+                        v0
+                    };
+                    for r in 0..N {
+                        let pair = a.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
                         let x: __m512bh = core::mem::transmute(_mm512_set1_epi32(pair));
-                        s0[r] = _mm512_dpbf16_ps(s0[r], x, v0);
-                        s1[r] = _mm512_dpbf16_ps(s1[r], x, v1);
-                    }
-                }
-            } else {
-                for p in 0..pairs {
-                    let v0: __m512bh =
-                        core::mem::transmute(_mm512_loadu_si512(b0.add(p * 32).cast()));
-                    for (r, s) in s0.iter_mut().enumerate() {
-                        let pair = ap.add(r * a_rs + 2 * p).cast::<i32>().read_unaligned();
-                        let x: __m512bh = core::mem::transmute(_mm512_set1_epi32(pair));
-                        *s = _mm512_dpbf16_ps(*s, x, v0);
+                        s0[r][ch] = _mm512_dpbf16_ps(s0[r][ch], x, v0);
+                        if TWO {
+                            s1[r][ch] = _mm512_dpbf16_ps(s1[r][ch], x, v1);
+                        }
                     }
                 }
             }
-            for r in 0..R.min(nr - g * R) {
-                let cr = c.add((g * R + r) * c_rs);
-                let (mut y0, mut y1) = (s0[r], s1[r]);
-                if acc {
+            let whole = self.pairs / CH * CH;
+            if two {
+                for p0 in (0..whole).step_by(CH) {
+                    for ch in 0..CH {
+                        step::<N, CH, true>(a, self.a_rs, self.b, p0 + ch, ch, &mut s0, &mut s1);
+                    }
+                }
+                for p in whole..self.pairs {
+                    step::<N, CH, true>(a, self.a_rs, self.b, p, p - whole, &mut s0, &mut s1);
+                }
+            } else {
+                for p0 in (0..whole).step_by(CH) {
+                    for ch in 0..CH {
+                        step::<N, CH, false>(a, self.a_rs, self.b, p0 + ch, ch, &mut s0, &mut s1);
+                    }
+                }
+                for p in whole..self.pairs {
+                    step::<N, CH, false>(a, self.a_rs, self.b, p, p - whole, &mut s0, &mut s1);
+                }
+            }
+            for r in 0..N {
+                for ch in 1..CH {
+                    s0[r][0] = _mm512_add_ps(s0[r][0], s0[r][ch]);
+                    s1[r][0] = _mm512_add_ps(s1[r][0], s1[r][ch]);
+                }
+            }
+            for r in 0..N {
+                let cr = c.add(r * self.c_rs);
+                let (mut y0, mut y1) = (s0[r][0], s1[r][0]);
+                if self.acc {
                     y0 = _mm512_add_ps(y0, _mm512_maskz_loadu_ps(m0, cr));
                     y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, cr.add(TILE_ROWS)));
                 }
@@ -536,9 +760,11 @@ pub(crate) fn linear(
         ));
     }
     let kp = w.kp;
-    let mut a = vec![0u16; operand_len(rows, kp, w)];
+    // Rows past `rows` (in the last block of 32) feed only outputs that are dropped.
+    let mut a = crate::scratch::Scratch::<u16>::stale(operand_len(rows, kp, w));
     for (ar, xr) in a.chunks_mut(kp).zip(x.chunks_exact(k)) {
         to_bf16(ar, xr);
+        ar[k..].fill(0);
     }
     matmul(dst, &a, kp, w, acc, threads)
 }
@@ -668,6 +894,59 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_vector_packing_rounds_as_the_scalar_one() {
+        // Whole tiles (the vector paths) and partial ones, with the values where rounding
+        // differs: ties, NaN (quieted), infinities, subnormals, signed zeros.
+        let special = [
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7F80_0001),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::from_bits(1),
+            f32::from_bits(0x8000_8000),
+            -0.0,
+            f32::from_bits(0x3F80_8000),
+            f32::from_bits(0x3F81_8000),
+            f32::MAX,
+        ];
+        let (k, n) = (70, 50);
+        let v = |i: usize, j: usize| {
+            let h = i * 131 + j * 71;
+            if h.is_multiple_of(5) {
+                special[h / 5 % special.len()]
+            } else {
+                ((h % 211) as f32 - 105.0) / 7.3
+            }
+        };
+        let torch: Vec<f32> = (0..n * k).map(|x| v(x % k, x / k)).collect();
+        let transposed: Vec<f32> = (0..k * n).map(|x| v(x / n, x % n)).collect();
+        let a = PackedBf16::pack(&torch, k, n, 1, k).unwrap();
+        let b = PackedBf16::pack(&transposed, k, n, n, 1).unwrap();
+        for i in 0..k {
+            for j in 0..n {
+                let d = i % TILE_K;
+                let at = (d / 2) * TILE_K + 2 * (j % TILE_ROWS) + d % 2;
+                let want = bf16(v(i, j));
+                assert_eq!(a.tile(j / TILE_ROWS, i / TILE_K)[at], want, "({i}, {j})");
+                assert_eq!(b.tile(j / TILE_ROWS, i / TILE_K)[at], want, "({i}, {j})");
+            }
+        }
+        // Everything else is padding, and stays zero.
+        assert_eq!(a.data, b.data);
+        let mut rest = a.data.clone();
+        let tiles_k = a.kp / TILE_K;
+        for i in 0..k {
+            for j in 0..n {
+                let d = i % TILE_K;
+                let tile = (j / TILE_ROWS * tiles_k + i / TILE_K) * TILE_ROWS * TILE_K;
+                rest[tile + (d / 2) * TILE_K + 2 * (j % TILE_ROWS) + d % 2] = 0;
+            }
+        }
+        assert!(rest.iter().all(|&x| x == 0));
     }
 
     #[test]

@@ -24,6 +24,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use crate::scratch::Scratch;
+
 /// Whether the CPU has AVX-512F (checked once, at run time).
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -494,12 +496,13 @@ fn attention(
             let (q, k, v) = head_qkv(qkv, job, (n, c), heads);
             return attention_head_bf16(q, k, v, n, hd, 3 * c, scale);
         }
-        head_forward(qkv, job, (n, c), heads).map(|(o, _)| o)
+        head_forward(qkv, job, (n, c), heads).map(|(o, _)| Scratch::from_vec(o))
     };
     // On one thread the heads run on the caller's: a segmenter per camera view runs each on
     // its own thread, and handing the heads to rayon's single worker would queue both views'
     // heads behind each other.
-    let per: Vec<candle_core::Result<Vec<f32>>> = if candle_core::utils::get_num_threads() <= 1 {
+    let per: Vec<candle_core::Result<Scratch<f32>>> = if candle_core::utils::get_num_threads() <= 1
+    {
         (0..b * heads).map(head).collect()
     } else {
         (0..b * heads).into_par_iter().map(head).collect()
@@ -535,7 +538,12 @@ fn head_forward(
 }
 
 /// The heads' outputs (`n × hd` each, in job order) into `out [b·n × c]`.
-fn scatter_heads(out: &mut [f32], per: &[Vec<f32>], (n, c): (usize, usize), heads: usize) {
+fn scatter_heads<O: core::ops::Deref<Target = [f32]>>(
+    out: &mut [f32],
+    per: &[O],
+    (n, c): (usize, usize),
+    heads: usize,
+) {
     let hd = c / heads;
     for (job, o) in per.iter().enumerate() {
         let (img, h) = (job / heads, job % heads);
@@ -557,7 +565,7 @@ fn attention_head_bf16(
     hd: usize,
     rs: usize,
     scale: f32,
-) -> candle_core::Result<Vec<f32>> {
+) -> candle_core::Result<Scratch<f32>> {
     use crate::amx::{matmul, operand_len, to_bf16, PackedBf16};
     let last = (n - 1) * rs + hd;
     if q.len() < last || k.len() < last || v.len() < last {
@@ -565,28 +573,41 @@ fn attention_head_bf16(
     }
     let msg = candle_core::Error::Msg;
     // Kᵀ: element (i < hd, token j) at k[j · rs + i].
-    let kt = PackedBf16::pack(k, hd, n, 1, rs).ok_or_else(|| extent_error("k"))?;
+    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(hd, n)).into_vec();
+    let kt = PackedBf16::pack_into(k, hd, n, 1, rs, buf).ok_or_else(|| extent_error("k"))?;
     let kp = hd.div_ceil(32) * 32;
-    let mut qa = vec![0u16; operand_len(n, kp, &kt)];
+    // Rows past `n` feed only dropped outputs; each row's padding past `hd` must be zero.
+    let mut qa = Scratch::<u16>::stale(operand_len(n, kp, &kt));
     for (t, row) in qa.chunks_mut(kp).take(n).enumerate() {
         to_bf16(row, &q[t * rs..t * rs + hd]);
+        row[hd..].fill(0);
     }
-    let mut s = vec![0f32; n * n];
+    let mut s = Scratch::<f32>::stale(n * n);
     matmul(&mut s, &qa, kp, &kt, false, 1).map_err(msg)?;
-    for x in &mut s {
+    recycle(kt);
+    for x in s.iter_mut() {
         *x *= scale;
     }
     softmax_rows(&mut s, n);
     // V: element (token i, j < hd) at v[i · rs + j].
-    let vp = PackedBf16::pack(v, n, hd, rs, 1).ok_or_else(|| extent_error("v"))?;
+    drop(qa);
+    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(n, hd)).into_vec();
+    let vp = PackedBf16::pack_into(v, n, hd, rs, 1, buf).ok_or_else(|| extent_error("v"))?;
     let np = n.div_ceil(32) * 32;
-    let mut sa = vec![0u16; operand_len(n, np, &vp)];
+    let mut sa = Scratch::<u16>::stale(operand_len(n, np, &vp));
     for (row, src) in sa.chunks_mut(np).zip(s.chunks_exact(n)) {
         to_bf16(row, src);
+        row[n..].fill(0);
     }
-    let mut o = vec![0f32; n * hd];
+    let mut o = Scratch::<f32>::stale(n * hd);
     matmul(&mut o, &sa, np, &vp, false, 1).map_err(msg)?;
+    recycle(vp);
     Ok(o)
+}
+
+/// A per-call packed operand's buffer back to this thread's pool.
+fn recycle(p: crate::amx::PackedBf16) {
+    drop(Scratch::from_vec(p.into_data()));
 }
 
 /// One pre-norm block's parameters as flat slices (PyTorch layouts).
@@ -656,18 +677,20 @@ pub(crate) fn block_forward(
     if !shapes_ok {
         return Err(extent_error("block parameters"));
     }
-    let mut y = vec![0f32; rows * c];
+    // Each temporary is written whole before it is read (layer norm, the products, the
+    // heads), so it comes from this thread's pool as it is.
+    let mut y = Scratch::<f32>::stale(rows * c);
     layer_norm_rows(&mut y, x, p.norm1_w, p.norm1_b, p.eps);
-    let mut qkv = vec![0f32; rows * 3 * c];
+    let mut qkv = Scratch::<f32>::stale(rows * 3 * c);
     linear(&mut qkv, &y, p.qkv_w, Some(p.qkv_b), c)?;
     attention(&mut y, &qkv, b, n, c, p.heads, p.attn_bf16)?;
     drop(qkv);
-    let mut proj = vec![0f32; rows * c];
+    let mut proj = Scratch::<f32>::stale(rows * c);
     linear(&mut proj, &y, p.proj_w, None, c)?;
     let mut x1 = x.to_vec();
     residual_rows(&mut x1, &proj, p.proj_b, p.ls1);
     layer_norm_rows(&mut y, &x1, p.norm2_w, p.norm2_b, p.eps);
-    let mut h = vec![0f32; rows * hidden];
+    let mut h = Scratch::<f32>::stale(rows * hidden);
     linear(&mut h, &y, p.fc1_w, Some(p.fc1_b), c)?;
     gelu_in_place(&mut h);
     linear(&mut proj, &h, p.fc2_w, None, hidden)?;
@@ -779,6 +802,27 @@ pub(crate) fn conv3x3(
 /// Copies the channel parts of pixel-major images `[b × h × w × c]` side by side into the
 /// zero-padded pixel rows of `padded` (`(h + 2) × (w + 2)` per image, `Σc` per pixel), each
 /// pixel's part through `put` (a copy, or a rounding to bf16).
+/// Zeroes what [`pad_parts`] does not write in a padded buffer of `cin` values per position
+/// (`b` images of `ph × pw` positions, then a tail): the border positions and the tail.
+fn zero_padding<T: Copy + Default>(
+    padded: &mut [T],
+    cin: usize,
+    (b, ph, pw): (usize, usize, usize),
+) {
+    let row = pw * cin;
+    for (i, r) in padded.chunks_mut(row).take(b * ph).enumerate() {
+        if i % ph == 0 || i % ph == ph - 1 {
+            r.fill(T::default());
+        } else {
+            r[..cin].fill(T::default());
+            r[row - cin..].fill(T::default());
+        }
+    }
+    if let Some(tail) = padded.get_mut(b * ph * row..) {
+        tail.fill(T::default());
+    }
+}
+
 fn pad_parts<T>(
     padded: &mut [T],
     parts: &[(&[f32], usize)],
@@ -863,9 +907,10 @@ pub(crate) fn conv3x3_bf16(
     }
     let (ph, pw) = (h + 2, wd + 2);
     let m = b * ph * pw;
-    let mut padded = vec![0u16; 2 * pw * cin + crate::amx::operand_len(m, cin, &w[0])];
+    let mut padded = Scratch::<u16>::stale(2 * pw * cin + crate::amx::operand_len(m, cin, &w[0]));
+    zero_padding(&mut padded, cin, (b, ph, pw));
     pad_parts(&mut padded, parts, (b, h, wd), crate::amx::to_bf16);
-    let mut acc = vec![0f32; m * out];
+    let mut acc = Scratch::<f32>::stale(m * out);
     fill_rows(&mut acc, bias);
     let threads = candle_core::utils::get_num_threads();
     for (ky, wk) in w.iter().enumerate() {

@@ -244,9 +244,10 @@ impl Decoder {
                 })
                 .as_ref();
             if let Some([p1, p2, p3]) = packed {
-                let mut s1 = vec![0f32; px * stem];
+                // Both written whole by the convolutions.
+                let mut s1 = crate::scratch::Scratch::<f32>::stale(px * stem);
                 fused::conv3x3_bf16(&mut s1, &[(s[1], 3)], p1, s[3], (b, h, w), true)?;
-                let mut s2 = vec![0f32; px * stem];
+                let mut s2 = crate::scratch::Scratch::<f32>::stale(px * stem);
                 fused::conv3x3_bf16(&mut s2, &[(&s1, stem)], p2, s[5], (b, h, w), true)?;
                 drop(s1);
                 let mut x = vec![0f32; px * out];

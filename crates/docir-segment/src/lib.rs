@@ -13,6 +13,7 @@ mod interp;
 mod metrics;
 mod model;
 mod panels;
+mod scratch;
 #[cfg(feature = "sim")]
 pub mod sim_export;
 mod train;
