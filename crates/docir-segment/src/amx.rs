@@ -35,6 +35,9 @@ const TILE_ROWS: usize = 16;
 const TILE_K: usize = 32;
 /// Output rows (and columns) of one kernel call: 2×2 accumulator tiles.
 const BLOCK: usize = 32;
+/// Rows of `a` the AVX-512 kernel takes per block of the weight: 128 rows at depth 1536 are
+/// 384 KiB of bf16, inside a core's L2.
+const PANEL_ROWS: usize = 128;
 
 /// Which bf16 product kernel this CPU runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -437,7 +440,7 @@ unsafe fn block_32x32(
 /// pair) rather than the padded one, and writes `C` in place with masked stores.
 ///
 /// # Safety
-/// The CPU has AVX-512F and AVX-512 BF16; `1 ≤ nr ≤ 32`, `1 ≤ nc ≤ 32`, `nb < np / 32`;
+/// The CPU has AVX-512F and AVX-512 BF16; `nr ≥ 1`, `1 ≤ nc ≤ 32`, `nb < np / 32`;
 /// `a.len() ≥ (nr - 1) · a_rs + kp`; `c` is valid for reads and writes of `nr` rows of `nc`
 /// f32 `c_rs` values apart and overlaps neither `a` nor `w`.
 #[cfg(target_arch = "x86_64")]
@@ -454,7 +457,7 @@ unsafe fn block_avx512(
     (nr, nc): (usize, usize),
 ) {
     const R: usize = 8;
-    debug_assert!(nr >= 1 && a.len() >= (nr - 1) * a_rs + w.kp && nr <= BLOCK);
+    debug_assert!(nr >= 1 && a.len() >= (nr - 1) * a_rs + w.kp);
     // Column block nb's two B tile columns, each `kp / 2` rows of 32 values (its tiles for
     // consecutive 32-deep steps are adjacent in `data`).
     let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
@@ -684,25 +687,39 @@ pub(crate) fn matmul(
             };
             let row0 = task * per_task * BLOCK;
             let task_rows = out.len() / n;
+            if !amx {
+                // Column blocks outer, over panels of rows: a block of the weight (32 columns,
+                // 24 KiB at depth 384) is read from memory once per panel and stays in cache
+                // for the panel's rows. A ViT's weights (44 MB for ViT-S/14 in bf16) do not fit
+                // in the last-level cache, and 32-row blocks outer read each one again for
+                // every 32 rows.
+                for r0 in (0..task_rows).step_by(PANEL_ROWS) {
+                    let nr = PANEL_ROWS.min(task_rows - r0);
+                    let ab = &a[(row0 + r0) * a_rs..];
+                    for nb in 0..w.np / BLOCK {
+                        let nc = BLOCK.min(n - nb * BLOCK);
+                        let d = out[r0 * n + nb * BLOCK..].as_mut_ptr();
+                        // SAFETY: `kernel` found AVX-512F and AVX-512 BF16; `ab` holds
+                        // `(nr - 1) · a_rs + kp` values (`a.len() ≥ operand_len`, checked
+                        // above, and these rows are below `rows`); `nb < np / 32`; the
+                        // `nr × nc` block of `out` at row `r0`, column `nb · 32`, rows `n`
+                        // apart, is inside `out` and borrowed exclusively.
+                        unsafe { block_avx512(ab, a_rs, w, nb, d, n, acc, (nr, nc)) };
+                    }
+                }
+                return;
+            }
             for rb in (0..task_rows).step_by(BLOCK) {
                 let nr = BLOCK.min(task_rows - rb);
                 let ab = &a[(row0 + rb) * a_rs..];
                 for nb in 0..w.np / BLOCK {
                     let nc = BLOCK.min(n - nb * BLOCK);
                     let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
-                    if !amx {
-                        // SAFETY: `kernel` found AVX-512F and AVX-512 BF16; `ab` holds
-                        // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
-                        // this block starts at a multiple of 32 rows below `rows`);
-                        // `nb < np / 32`; the `nr × nc` block of `out` at row `rb`, column
-                        // `nb · 32`, rows `n` apart, is inside `out` and borrowed
-                        // exclusively.
-                        unsafe { block_avx512(ab, a_rs, w, nb, d, n, acc, (nr, nc)) };
-                        continue;
-                    }
                     if nr == BLOCK && nc == BLOCK {
                         // SAFETY: the configuration above is loaded on this thread; `ab` holds
-                        // `31 · a_rs + kp` values (as above); `nb < np / 32`; the 32 × 32
+                        // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
+                        // this block starts at a multiple of 32 rows below `rows`);
+                        // `nb < np / 32`; the 32 × 32
                         // block of `out` at row `rb`, column `nb · 32`, rows `n ≥ 32` apart,
                         // is inside `out` (32 whole rows and columns remain) and borrowed
                         // exclusively.
