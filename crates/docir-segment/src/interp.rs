@@ -35,19 +35,76 @@ pub(crate) fn bicubic_weights(out: usize, inp: usize, ratio: f64) -> Vec<f32> {
     w
 }
 
-/// Row-major `(out, inp)` weights of PyTorch's bilinear resampling, `align_corners=False`.
-pub(crate) fn bilinear_weights(out: usize, inp: usize) -> Vec<f32> {
-    let mut w = vec![0f32; out * inp];
+/// The two taps `(i0, i1, w0, w1)` of each of `out` outputs of PyTorch's bilinear resampling
+/// of `inp` values, `align_corners=False` (`i0 == i1` at a border).
+fn bilinear_taps(out: usize, inp: usize) -> impl Iterator<Item = (usize, usize, f32, f32)> {
     let ratio = inp as f64 / out as f64;
-    for o in 0..out {
+    (0..out).map(move |o| {
         let src = ((o as f64 + 0.5) * ratio - 0.5).max(0.0);
         let i0 = (src.floor() as usize).min(inp - 1);
         let i1 = (i0 + 1).min(inp - 1);
         let l = (src - i0 as f64) as f32;
-        w[o * inp + i0] += 1.0 - l;
-        w[o * inp + i1] += l;
+        (i0, i1, 1.0 - l, l)
+    })
+}
+
+/// Row-major `(out, inp)` weights of PyTorch's bilinear resampling, `align_corners=False`.
+pub(crate) fn bilinear_weights(out: usize, inp: usize) -> Vec<f32> {
+    let mut w = vec![0f32; out * inp];
+    for (o, (i0, i1, w0, w1)) in bilinear_taps(out, inp).enumerate() {
+        w[o * inp + i0] += w0;
+        w[o * inp + i1] += w1;
     }
     w
+}
+
+/// The first largest of `v`'s values (as candle's `argmax`: a later equal value does not win).
+fn first_max(v: &[f32]) -> u16 {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate().skip(1) {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best as u16
+}
+
+/// Class ids `[out_h × out_w]` from pixel-major logits `[h × w × k]`: each class's map
+/// resampled bilinearly (as [`bilinear_weights`]) and the first largest class per pixel, in
+/// one pass without the resampled logits (rows blended first, then the two columns of each
+/// output pixel). The deploy loop's frames (64²) are smaller than the segmenter's input
+/// (112²), and the resampling as matrix products with NCHW copies around them cost more than
+/// the decoder's last layer.
+pub(crate) fn resample_argmax_nhwc(
+    logits: &[f32],
+    (h, w, k): (usize, usize, usize),
+    (out_h, out_w): (usize, usize),
+) -> Vec<u16> {
+    if k == 0 || h == 0 || w == 0 || logits.len() < h * w * k {
+        return vec![0; out_h * out_w];
+    }
+    if (h, w) == (out_h, out_w) {
+        return logits.chunks_exact(k).take(h * w).map(first_max).collect();
+    }
+    let cols: Vec<_> = bilinear_taps(out_w, w).collect();
+    let row = w * k;
+    let mut blended = vec![0f32; row];
+    let mut px = vec![0f32; k];
+    let mut ids = Vec::with_capacity(out_h * out_w);
+    for (y0, y1, a0, a1) in bilinear_taps(out_h, h) {
+        let (r0, r1) = (&logits[y0 * row..][..row], &logits[y1 * row..][..row]);
+        for ((b, p), q) in blended.iter_mut().zip(r0).zip(r1) {
+            *b = a0 * p + a1 * q;
+        }
+        for &(x0, x1, b0, b1) in &cols {
+            let (c0, c1) = (&blended[x0 * k..][..k], &blended[x1 * k..][..k]);
+            for ((v, p), q) in px.iter_mut().zip(c0).zip(c1) {
+                *v = b0 * p + b1 * q;
+            }
+            ids.push(first_max(&px));
+        }
+    }
+    ids
 }
 
 pub(crate) fn matrix(w: Vec<f32>, out: usize, inp: usize, dev: &Device) -> Result<Tensor> {
@@ -209,6 +266,53 @@ mod tests {
             (v[1][1] - (0.75 * (0.75 * 0.0 + 0.25 * 4.0) + 0.25 * (0.75 * 8.0 + 0.25 * 12.0)))
                 .abs()
                 < 1e-5
+        );
+    }
+
+    #[test]
+    fn fused_resample_argmax_is_the_argmax_of_the_resampled_logits() {
+        let dev = Device::Cpu;
+        for ((h, w, k), (oh, ow)) in [
+            ((12, 10, 5), (7, 6)),
+            ((9, 9, 3), (9, 9)),
+            ((5, 8, 4), (11, 13)),
+        ] {
+            let v: Vec<f32> = (0..h * w * k)
+                .map(|i| ((i * 7919 % 1013) as f32 / 101.3).sin() * 3.0)
+                .collect();
+            let nhwc = Tensor::from_vec(v.clone(), (1, h, w, k), &dev).unwrap();
+            let want: Vec<u32> = bilinear_nchw(
+                &nhwc.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap(),
+                oh,
+                ow,
+            )
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .argmax(candle_core::D::Minus1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+            let got = resample_argmax_nhwc(&v, (h, w, k), (oh, ow));
+            assert_eq!(got.len(), oh * ow);
+            let same = got
+                .iter()
+                .zip(&want)
+                .filter(|(g, w)| u32::from(**g) == **w)
+                .count();
+            // The two orders of the separable products round differently: a near tie may flip.
+            assert!(
+                same + same / 50 >= got.len(),
+                "{same} of {} agree",
+                got.len()
+            );
+        }
+        // Ties go to the first class, as candle's argmax.
+        assert_eq!(
+            resample_argmax_nhwc(&[1.0, 3.0, 3.0, 0.0], (1, 1, 4), (1, 1)),
+            vec![1]
         );
     }
 

@@ -1,6 +1,6 @@
 use std::path::Path;
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use docir_mask::IdMap;
 
 use crate::classes::ClassList;
@@ -249,6 +249,29 @@ impl Segmenter {
         let logits = self.logits(&x)?;
         let (iw, ih) = (self.cfg.input_width, self.cfg.input_height);
         let mut out = Vec::with_capacity(frames.len());
+        let k = logits.dim(3)?;
+        let per_image = ih * iw * k;
+        let fast = logits.device().is_cpu() && logits.dtype() == DType::F32;
+        let logits_cpu = if fast {
+            Some(logits.contiguous()?)
+        } else {
+            None
+        };
+        if let Some(l) = &logits_cpu {
+            let guard = [l.storage_and_layout()];
+            if let Some(s) = crate::fused::cpu_f32_slices(&guard) {
+                return Ok(frames
+                    .iter()
+                    .zip(s[0].chunks_exact(per_image))
+                    .map(|(&(_, w, h), l)| Segmentation {
+                        width: w,
+                        height: h,
+                        ids: interp::resample_argmax_nhwc(l, (ih, iw, k), (h, w)),
+                        id_map: self.id_map.clone(),
+                    })
+                    .collect());
+            }
+        }
         for (i, &(_, w, h)) in frames.iter().enumerate() {
             let l = logits.narrow(0, i, 1)?;
             let l = if (w, h) == (iw, ih) {
