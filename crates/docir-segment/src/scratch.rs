@@ -17,6 +17,10 @@ use std::thread::LocalKey;
 
 /// Buffers kept per thread and element type; more are dropped.
 const KEEP: usize = 16;
+/// Bytes kept per thread and element type: a buffer that would take the pool past this is
+/// freed (a forward at 224² with a large batch makes temporaries of tens of MB, which a
+/// thread need not hold between calls).
+const KEEP_BYTES: usize = 64 << 20;
 
 /// An element type with a per-thread pool.
 pub(crate) trait Pooled: Copy + Default + 'static {
@@ -108,7 +112,8 @@ impl<T: Pooled> Drop for Scratch<T> {
         // A thread being torn down has no pool left: the buffer is freed.
         let _ = T::pool().try_with(|p| {
             if let Ok(mut p) = p.try_borrow_mut() {
-                if p.len() < KEEP {
+                let held: usize = p.iter().map(Vec::capacity).sum::<usize>() + v.capacity();
+                if p.len() < KEEP && held * core::mem::size_of::<T>() <= KEEP_BYTES {
                     p.push(v);
                 }
             }
@@ -152,5 +157,12 @@ mod tests {
         assert_ne!(big.as_ptr(), p);
         assert_eq!(big.into_vec().len(), 2000);
         assert_eq!(Scratch::<f32>::stale(900).as_ptr(), p);
+        // A buffer past the pool's byte budget is freed, not kept.
+        let kept = || u16::pool().with(|p| p.borrow().iter().map(Vec::capacity).sum::<usize>());
+        let before = kept();
+        drop(Scratch::<u16>::stale(KEEP_BYTES));
+        assert_eq!(kept(), before);
+        drop(Scratch::<u16>::stale(1000));
+        assert!(kept() >= before + 1000);
     }
 }
