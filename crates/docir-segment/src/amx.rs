@@ -431,8 +431,9 @@ unsafe fn block_32x32(
     }
 }
 
-/// `C[nr × nc] (+)= a · B` for one 32-column block `nb` of `w` with AVX-512 BF16 dot
-/// products (no tiles): up to 8 rows × 32 columns at a time in 16 accumulators; per pair of
+/// `C[nr × nc] = start + Σ_t a[off_t..] · B_t` for one 32-column block `nb` of each term's
+/// weight (1–3 terms, [`matmul_terms`]) with AVX-512 BF16 dot products (no tiles): up to 8
+/// rows × 32 columns at a time in 16 accumulators, every term into the same ones; per pair of
 /// depths, each row's two bf16 values broadcast as one 32-bit lane and one `vdpbf16ps` per
 /// 16-column half (a B tile row: 16 columns of pairs). Unlike the tiles it computes only
 /// the rows and 16-column halves that exist (a last group of fewer than 8 rows is its own
@@ -440,47 +441,71 @@ unsafe fn block_32x32(
 /// pair) rather than the padded one, and writes `C` in place with masked stores.
 ///
 /// # Safety
-/// The CPU has AVX-512F and AVX-512 BF16; `nr ≥ 1`, `1 ≤ nc ≤ 32`, `nb < np / 32`;
-/// `a.len() ≥ (nr - 1) · a_rs + kp`; `c` is valid for reads and writes of `nr` rows of `nc`
-/// f32 `c_rs` values apart and overlaps neither `a` nor `w`.
+/// The CPU has AVX-512F and AVX-512 BF16; `nr ≥ 1`, `1 ≤ nc ≤ 32`, 1–3 terms whose weights
+/// share `np`, `nb < np / 32`; `a.len() ≥ off + (nr - 1) · a_rs + kp` for every term; a bias
+/// has at least `nb · 32 + nc` values; `c` is valid for reads and writes of `nr` rows of `nc`
+/// f32 `c_rs` values apart and overlaps neither `a` nor the weights.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn block_avx512(
     a: &[u16],
     a_rs: usize,
-    w: &PackedBf16,
+    terms: &[(usize, &PackedBf16)],
     nb: usize,
     c: *mut f32,
     c_rs: usize,
-    acc: bool,
+    start: Start<'_>,
     (nr, nc): (usize, usize),
 ) {
     const R: usize = 8;
-    debug_assert!(nr >= 1 && a.len() >= (nr - 1) * a_rs + w.kp);
-    // Column block nb's two B tile columns, each `kp / 2` rows of 32 values (its tiles for
-    // consecutive 32-deep steps are adjacent in `data`).
-    let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
+    debug_assert!(
+        nr >= 1
+            && (1..=MAX_TERMS).contains(&terms.len())
+            && terms
+                .iter()
+                .all(|(off, w)| a.len() >= off + (nr - 1) * a_rs + w.kp)
+    );
+    let mut t = [Term {
+        a_off: 0,
+        b: [core::ptr::null(); 2],
+        pairs: 0,
+    }; MAX_TERMS];
+    for (slot, &(a_off, w)) in t.iter_mut().zip(terms) {
+        // Column block nb's two B tile columns, each `kp / 2` rows of 32 values (its tiles
+        // for consecutive 32-deep steps are adjacent in `data`).
+        let col = (w.kp / TILE_K) * TILE_ROWS * TILE_K;
+        *slot = Term {
+            a_off,
+            // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32`
+            // values lie inside `data` (`kp · np` values).
+            b: unsafe {
+                [
+                    w.data.as_ptr().add(2 * nb * col),
+                    w.data.as_ptr().add((2 * nb + 1) * col),
+                ]
+            },
+            // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
+            pairs: w.k.div_ceil(2),
+        };
+    }
     let g = RowGroup {
         a_rs,
-        // SAFETY: `2·nb + 1 < np / 16` (contract), so both columns of `kp / 2 · 32` values
-        // lie inside `data` (`kp · np` values).
-        b: unsafe {
-            [
-                w.data.as_ptr().add(2 * nb * col),
-                w.data.as_ptr().add((2 * nb + 1) * col),
-            ]
-        },
-        // Pairs past the weight's depth meet zero weights (as in the tiles' padding).
-        pairs: w.k.div_ceil(2),
+        terms: t,
+        n_terms: terms.len(),
         c_rs,
-        acc,
+        start: match start {
+            Start::Overwrite => Epilogue::Overwrite,
+            Start::Accumulate => Epilogue::Accumulate,
+            // SAFETY: the bias has `n ≥ nb · 32 + nc` values (checked by `matmul_terms`).
+            Start::Bias(b) => Epilogue::Bias(unsafe { b.as_ptr().add(nb * BLOCK) }),
+        },
         nc,
     };
     for r0 in (0..nr).step_by(R) {
         // SAFETY: rows r0.. of `a` start at `r0 · a_rs`, inside `a` (r0 < nr); the group's
-        // rows (< nr - r0) and `pairs ≤ kp / 2` stay inside `a` by the contract; `c` at row
-        // r0 keeps the contract's extent for the group's rows.
+        // rows (< nr - r0) and `pairs ≤ kp / 2` of each term stay inside `a` by the
+        // contract; `c` at row r0 keeps the contract's extent for the group's rows.
         unsafe {
             let ap = a.as_ptr().add(r0 * a_rs);
             let cp = c.add(r0 * c_rs);
@@ -498,15 +523,47 @@ unsafe fn block_avx512(
     }
 }
 
+/// Products summed into one output by one kernel call (the decoder's three kernel rows).
+const MAX_TERMS: usize = 3;
+
+/// One product of a block: its rows start `a_off` values into the operand.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Term {
+    a_off: usize,
+    /// The block's two B tile columns (16 output columns each).
+    b: [*const u16; 2],
+    pairs: usize,
+}
+
+/// What the sums start from: nothing, the output's values, or the bias of each column.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Start<'a> {
+    /// The output is overwritten.
+    Overwrite,
+    /// The sums are added onto the output.
+    Accumulate,
+    /// The output is `bias[col] + sums` (`bias` has one value per output column).
+    Bias(&'a [f32]),
+}
+
+/// [`Start`] for one column block, the bias at the block's first column.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Epilogue {
+    Overwrite,
+    Accumulate,
+    Bias(*const f32),
+}
+
 /// One 32-column block's operands for [`block_avx512`]'s row groups.
 #[cfg(target_arch = "x86_64")]
 struct RowGroup {
     a_rs: usize,
-    /// The block's two B tile columns (16 output columns each).
-    b: [*const u16; 2],
-    pairs: usize,
+    terms: [Term; MAX_TERMS],
+    n_terms: usize,
     c_rs: usize,
-    acc: bool,
+    start: Epilogue,
     /// Output columns that exist (1..=32): the second half is skipped at 16 or fewer.
     nc: usize,
 }
@@ -518,8 +575,9 @@ impl RowGroup {
     /// enough independent dot products in flight to hide `vdpbf16ps`'s latency.
     ///
     /// # Safety
-    /// As [`block_avx512`] for `N` rows from `a` (`a_rs` apart, `pairs` pairs each readable)
-    /// and `c` (`c_rs` apart).
+    /// As [`block_avx512`] for `N` rows from `a` (`a_rs` apart; for each term, `pairs` pairs
+    /// from `a_off` readable) and `c` (`c_rs` apart); a bias pointer has the block's `nc`
+    /// values.
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn run<const N: usize, const CH: usize>(&self, a: *const u16, c: *mut f32) {
         use core::arch::x86_64::*;
@@ -528,9 +586,10 @@ impl RowGroup {
         let mut s0 = [[_mm512_setzero_ps(); CH]; N];
         let mut s1 = [[_mm512_setzero_ps(); CH]; N];
         let two = self.nc > TILE_ROWS;
-        // SAFETY: every A read is the pair at `r · a_rs + 2p` for r < N, p < pairs, and every
-        // B read the 32 values at `p · 32` of a column, inside their extents by the contract;
-        // C is read and written only at rows < N and, through the masks, columns < nc.
+        // SAFETY: every A read is the pair at `a_off + r · a_rs + 2p` for r < N, p < pairs
+        // of a term, and every B read the 32 values at `p · 32` of a column, inside their
+        // extents by the contract; C and the bias are read and written only at rows < N and,
+        // through the masks, columns < nc.
         unsafe {
             // One pair into chain `ch` of every row (both halves when `TWO`).
             #[inline(always)]
@@ -565,24 +624,27 @@ impl RowGroup {
                     }
                 }
             }
-            let whole = self.pairs / CH * CH;
-            if two {
-                for p0 in (0..whole).step_by(CH) {
-                    for ch in 0..CH {
-                        step::<N, CH, true>(a, self.a_rs, self.b, p0 + ch, ch, &mut s0, &mut s1);
+            for t in &self.terms[..self.n_terms] {
+                let (a, b, pairs) = (a.add(t.a_off), t.b, t.pairs);
+                let whole = pairs / CH * CH;
+                if two {
+                    for p0 in (0..whole).step_by(CH) {
+                        for ch in 0..CH {
+                            step::<N, CH, true>(a, self.a_rs, b, p0 + ch, ch, &mut s0, &mut s1);
+                        }
                     }
-                }
-                for p in whole..self.pairs {
-                    step::<N, CH, true>(a, self.a_rs, self.b, p, p - whole, &mut s0, &mut s1);
-                }
-            } else {
-                for p0 in (0..whole).step_by(CH) {
-                    for ch in 0..CH {
-                        step::<N, CH, false>(a, self.a_rs, self.b, p0 + ch, ch, &mut s0, &mut s1);
+                    for p in whole..pairs {
+                        step::<N, CH, true>(a, self.a_rs, b, p, p - whole, &mut s0, &mut s1);
                     }
-                }
-                for p in whole..self.pairs {
-                    step::<N, CH, false>(a, self.a_rs, self.b, p, p - whole, &mut s0, &mut s1);
+                } else {
+                    for p0 in (0..whole).step_by(CH) {
+                        for ch in 0..CH {
+                            step::<N, CH, false>(a, self.a_rs, b, p0 + ch, ch, &mut s0, &mut s1);
+                        }
+                    }
+                    for p in whole..pairs {
+                        step::<N, CH, false>(a, self.a_rs, b, p, p - whole, &mut s0, &mut s1);
+                    }
                 }
             }
             for r in 0..N {
@@ -591,12 +653,23 @@ impl RowGroup {
                     s1[r][0] = _mm512_add_ps(s1[r][0], s1[r][ch]);
                 }
             }
+            let bias = match self.start {
+                Epilogue::Bias(b) => Some((
+                    _mm512_maskz_loadu_ps(m0, b),
+                    _mm512_maskz_loadu_ps(m1, b.add(TILE_ROWS)),
+                )),
+                _ => None,
+            };
             for r in 0..N {
                 let cr = c.add(r * self.c_rs);
                 let (mut y0, mut y1) = (s0[r][0], s1[r][0]);
-                if self.acc {
+                if let Epilogue::Accumulate = self.start {
                     y0 = _mm512_add_ps(y0, _mm512_maskz_loadu_ps(m0, cr));
                     y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, cr.add(TILE_ROWS)));
+                }
+                if let Some((b0, b1)) = bias {
+                    y0 = _mm512_add_ps(b0, y0);
+                    y1 = _mm512_add_ps(b1, y1);
                 }
                 _mm512_mask_storeu_ps(cr, m0, y0);
                 _mm512_mask_storeu_ps(cr.add(TILE_ROWS), m1, y1);
@@ -636,13 +709,12 @@ pub(crate) fn operand_len(rows: usize, a_rs: usize, w: &PackedBf16) -> usize {
 }
 
 /// `dst[rows × n] (+)= A · W` (adding onto `dst` when `acc`, else overwriting), row `r` of
-/// `A` being the padded-depth (`k` rounded up to 32) bf16 values from `a[r · a_rs]` on (rows may overlap: the
-/// decoder's convolution taps); values past `w`'s depth `k` meet zero weights. Row blocks of
-/// 32 are spread over `threads` rayon tasks.
+/// `A` being the padded-depth (`k` rounded up to 32) bf16 values from `a[r · a_rs]` on (rows
+/// may overlap); values past `w`'s depth `k` meet zero weights. Row blocks of 32 are spread
+/// over `threads` rayon tasks.
 ///
 /// # Errors
-/// A message naming the mismatch when the extents disagree, or when no bf16 kernel is
-/// [`available`] (the callers check first).
+/// As [`matmul_terms`].
 pub(crate) fn matmul(
     dst: &mut [f32],
     a: &[u16],
@@ -651,19 +723,72 @@ pub(crate) fn matmul(
     acc: bool,
     threads: usize,
 ) -> Result<(), String> {
+    let start = if acc {
+        Start::Accumulate
+    } else {
+        Start::Overwrite
+    };
+    matmul_terms(dst, a, a_rs, &[(0, w)], start, threads)
+}
+
+/// `dst[rows × n] = start + Σ_t A_t · W_t` for up to three products over one operand: term
+/// `(off, w)` reads row `r` from `a[off + r · a_rs]` on (the decoder's three kernel rows are
+/// the same padded copy at three offsets), all weights with the same `n`. On AVX-512 BF16 the
+/// terms sum in the kernel's registers and each output is stored once, with the bias added
+/// there; on AMX the terms run one after the other onto the output.
+///
+/// # Errors
+/// A message naming the mismatch when the extents disagree (an operand too short, weights of
+/// different widths, a short bias, no term or more than three), or when no bf16 kernel is
+/// [`available`] (the callers check first).
+pub(crate) fn matmul_terms(
+    dst: &mut [f32],
+    a: &[u16],
+    a_rs: usize,
+    terms: &[(usize, &PackedBf16)],
+    start: Start<'_>,
+    threads: usize,
+) -> Result<(), String> {
     let Some(kernel) = kernel() else {
         return Err("no bf16 products on this CPU (neither AMX-BF16 nor AVX-512 BF16)".into());
     };
-    let n = w.n;
-    let rows = dst.len() / n;
-    if dst.len() != rows * n || (rows > 0 && a.len() < operand_len(rows, a_rs, w)) {
+    let Some(&(_, first)) = terms.first() else {
+        return Err("bf16 product: no term".into());
+    };
+    if terms.len() > MAX_TERMS {
         return Err(format!(
-            "bf16 product: operand of {} values for {rows} rows {a_rs} apart, output {} for a \
-             {}×{n} weight",
-            a.len(),
-            dst.len(),
-            w.k
+            "bf16 product: {} terms, at most {MAX_TERMS}",
+            terms.len()
         ));
+    }
+    let n = first.n;
+    let rows = dst.len() / n;
+    if dst.len() != rows * n {
+        return Err(format!(
+            "bf16 product: output of {} values for a {}×{n} weight",
+            dst.len(),
+            first.k
+        ));
+    }
+    for &(off, w) in terms {
+        if w.n != n || (rows > 0 && a.len() < off + operand_len(rows, a_rs, w)) {
+            return Err(format!(
+                "bf16 product: operand of {} values for {rows} rows {a_rs} apart from {off}, \
+                 output {} for a {}×{} weight",
+                a.len(),
+                dst.len(),
+                w.k,
+                w.n
+            ));
+        }
+    }
+    if let Start::Bias(b) = start {
+        if b.len() < n {
+            return Err(format!(
+                "bf16 product: bias of {} values for {n} outputs",
+                b.len()
+            ));
+        }
     }
     #[cfg(target_arch = "x86_64")]
     {
@@ -671,20 +796,6 @@ pub(crate) fn matmul(
         let per_task = blocks.div_ceil(threads.max(1)).max(1);
         let amx = kernel == Kernel::Amx;
         let task = |(task, out): (usize, &mut [f32])| {
-            if amx {
-                let cfg = TileConfig::new();
-                // SAFETY: loads a valid palette-1 configuration (`TileConfig::new`) from a
-                // 64-byte aligned buffer; AMX is available (checked above).
-                unsafe {
-                    core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
-                };
-            }
-            // The tiles' scratch block for partial blocks (the AVX-512 kernel stores in place).
-            let mut c = if amx {
-                vec![0f32; BLOCK * BLOCK]
-            } else {
-                Vec::new()
-            };
             let row0 = task * per_task * BLOCK;
             let task_rows = out.len() / n;
             if !amx {
@@ -696,55 +807,72 @@ pub(crate) fn matmul(
                 for r0 in (0..task_rows).step_by(PANEL_ROWS) {
                     let nr = PANEL_ROWS.min(task_rows - r0);
                     let ab = &a[(row0 + r0) * a_rs..];
-                    for nb in 0..w.np / BLOCK {
+                    for nb in 0..first.np / BLOCK {
                         let nc = BLOCK.min(n - nb * BLOCK);
                         let d = out[r0 * n + nb * BLOCK..].as_mut_ptr();
-                        // SAFETY: `kernel` found AVX-512F and AVX-512 BF16; `ab` holds
-                        // `(nr - 1) · a_rs + kp` values (`a.len() ≥ operand_len`, checked
-                        // above, and these rows are below `rows`); `nb < np / 32`; the
+                        // SAFETY: `kernel` found AVX-512F and AVX-512 BF16; for every term
+                        // `ab` holds `off + (nr - 1) · a_rs + kp` values (`a.len() ≥ off +
+                        // operand_len`, checked above, and these rows are below `rows`);
+                        // `nb < np / 32` (the same `np` for every term: the same `n`); at
+                        // most three terms; the bias has `n` values (checked above); the
                         // `nr × nc` block of `out` at row `r0`, column `nb · 32`, rows `n`
                         // apart, is inside `out` and borrowed exclusively.
-                        unsafe { block_avx512(ab, a_rs, w, nb, d, n, acc, (nr, nc)) };
+                        unsafe { block_avx512(ab, a_rs, terms, nb, d, n, start, (nr, nc)) };
                     }
                 }
                 return;
             }
-            for rb in (0..task_rows).step_by(BLOCK) {
-                let nr = BLOCK.min(task_rows - rb);
-                let ab = &a[(row0 + rb) * a_rs..];
-                for nb in 0..w.np / BLOCK {
-                    let nc = BLOCK.min(n - nb * BLOCK);
-                    let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
-                    if nr == BLOCK && nc == BLOCK {
-                        // SAFETY: the configuration above is loaded on this thread; `ab` holds
-                        // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
-                        // this block starts at a multiple of 32 rows below `rows`);
-                        // `nb < np / 32`; the 32 × 32
-                        // block of `out` at row `rb`, column `nb · 32`, rows `n ≥ 32` apart,
-                        // is inside `out` (32 whole rows and columns remain) and borrowed
-                        // exclusively.
-                        unsafe { block_32x32(ab, a_rs, w, nb, d, n, acc) };
-                        continue;
-                    }
-                    // SAFETY: as above, into the 32 × 32 scratch `c` (rows 32 apart).
-                    unsafe { block_32x32(ab, a_rs, w, nb, c.as_mut_ptr(), BLOCK, false) };
-                    for r in 0..nr {
-                        let d = &mut out[(rb + r) * n + nb * BLOCK..][..nc];
-                        let s = &c[r * BLOCK..][..nc];
-                        if acc {
-                            for (d, s) in d.iter_mut().zip(s) {
-                                *d += *s;
+            let cfg = TileConfig::new();
+            // SAFETY: loads a valid palette-1 configuration (`TileConfig::new`) from a
+            // 64-byte aligned buffer; AMX is available (checked above).
+            unsafe {
+                core::arch::asm!("ldtilecfg [{0}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly))
+            };
+            // The tiles' scratch block for partial blocks.
+            let mut c = vec![0f32; BLOCK * BLOCK];
+            if let Start::Bias(b) = start {
+                for row in out.chunks_exact_mut(n) {
+                    row.copy_from_slice(&b[..n]);
+                }
+            }
+            // Each term in turn: the first as `start` says, the others onto the output.
+            for (ti, &(off, w)) in terms.iter().enumerate() {
+                let acc = ti > 0 || !matches!(start, Start::Overwrite);
+                for rb in (0..task_rows).step_by(BLOCK) {
+                    let nr = BLOCK.min(task_rows - rb);
+                    let ab = &a[off + (row0 + rb) * a_rs..];
+                    for nb in 0..w.np / BLOCK {
+                        let nc = BLOCK.min(n - nb * BLOCK);
+                        let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
+                        if nr == BLOCK && nc == BLOCK {
+                            // SAFETY: the configuration above is loaded on this thread; `ab` holds
+                            // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
+                            // this block starts at a multiple of 32 rows below `rows`);
+                            // `nb < np / 32`; the 32 × 32
+                            // block of `out` at row `rb`, column `nb · 32`, rows `n ≥ 32` apart,
+                            // is inside `out` (32 whole rows and columns remain) and borrowed
+                            // exclusively.
+                            unsafe { block_32x32(ab, a_rs, w, nb, d, n, acc) };
+                            continue;
+                        }
+                        // SAFETY: as above, into the 32 × 32 scratch `c` (rows 32 apart).
+                        unsafe { block_32x32(ab, a_rs, w, nb, c.as_mut_ptr(), BLOCK, false) };
+                        for r in 0..nr {
+                            let d = &mut out[(rb + r) * n + nb * BLOCK..][..nc];
+                            let s = &c[r * BLOCK..][..nc];
+                            if acc {
+                                for (d, s) in d.iter_mut().zip(s) {
+                                    *d += *s;
+                                }
+                            } else {
+                                d.copy_from_slice(s);
                             }
-                        } else {
-                            d.copy_from_slice(s);
                         }
                     }
                 }
             }
-            if amx {
-                // SAFETY: releases this thread's tile state (no operands).
-                unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
-            }
+            // SAFETY: releases this thread's tile state (no operands).
+            unsafe { core::arch::asm!("tilerelease", options(nostack, nomem)) };
         };
         let chunk = per_task * BLOCK * n;
         if threads <= 1 {
@@ -765,7 +893,7 @@ pub(crate) fn linear(
     dst: &mut [f32],
     x: &[f32],
     w: &PackedBf16,
-    acc: bool,
+    start: Start<'_>,
     threads: usize,
 ) -> Result<(), String> {
     let k = w.k;
@@ -783,7 +911,7 @@ pub(crate) fn linear(
         to_bf16(ar, xr);
         ar[k..].fill(0);
     }
-    matmul(dst, &a, kp, w, acc, threads)
+    matmul_terms(dst, &a, kp, &[(0, w)], start, threads)
 }
 
 #[cfg(test)]
@@ -840,7 +968,7 @@ mod tests {
             let p = PackedBf16::pack(&w, k, n, 1, k).unwrap();
             let want = reference(&x, &w, k, n);
             let mut got = vec![1f32; rows * n];
-            linear(&mut got, &x, &p, false, threads).unwrap();
+            linear(&mut got, &x, &p, Start::Overwrite, threads).unwrap();
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             let err = got
                 .iter()
@@ -852,11 +980,56 @@ mod tests {
             );
             // Accumulating adds onto what is there.
             let mut twice = got.clone();
-            linear(&mut twice, &x, &p, true, threads).unwrap();
+            linear(&mut twice, &x, &p, Start::Accumulate, threads).unwrap();
             for (t, g) in twice.iter().zip(&got) {
                 assert!((t - 2.0 * g).abs() <= 1e-5 * g.abs().max(1.0));
             }
         }
+    }
+
+    #[test]
+    fn terms_and_bias_sum_as_separate_products() {
+        if !available() {
+            return;
+        }
+        // Small integers: every product and sum is exact, so the orders cannot differ.
+        // Three overlapping windows of one operand (as the decoder's kernel rows), odd sizes.
+        let (rows, k, n, step): (usize, usize, usize, usize) = (37, 21, 45, 5);
+        let kp = k.div_ceil(TILE_K) * TILE_K;
+        let ws: Vec<PackedBf16> = (0..3)
+            .map(|t| {
+                let w: Vec<f32> = (0..n * k).map(|i| ((i * 7 + t) % 5) as f32 - 2.0).collect();
+                PackedBf16::pack(&w, k, n, 1, k).unwrap()
+            })
+            .collect();
+        let bias: Vec<f32> = (0..n).map(|j| j as f32 - 20.0).collect();
+        let len = 2 * step * kp + operand_len(rows, kp, &ws[0]);
+        let a: Vec<u16> = (0..len)
+            .map(|i| {
+                bf16(if i % kp < k {
+                    (i % 7) as f32 - 3.0
+                } else {
+                    0.0
+                })
+            })
+            .collect();
+        let terms = [(0, &ws[0]), (step * kp, &ws[1]), (2 * step * kp, &ws[2])];
+        for threads in [1, 2] {
+            let mut want = vec![0f32; rows * n];
+            for r in want.chunks_mut(n) {
+                r.copy_from_slice(&bias);
+            }
+            for &(off, w) in &terms {
+                matmul(&mut want, &a[off..], kp, w, true, threads).unwrap();
+            }
+            let mut got = vec![f32::NAN; rows * n];
+            matmul_terms(&mut got, &a, kp, &terms, Start::Bias(&bias), threads).unwrap();
+            assert_eq!(got, want);
+        }
+        let mut dst = vec![0f32; rows * n];
+        assert!(matmul_terms(&mut dst, &a, kp, &terms, Start::Bias(&bias[..3]), 1).is_err());
+        assert!(matmul_terms(&mut dst, &a[..len - 1], kp, &terms, Start::Overwrite, 1).is_err());
+        assert!(matmul_terms(&mut dst, &a, kp, &[], Start::Overwrite, 1).is_err());
     }
 
     #[test]
@@ -872,7 +1045,7 @@ mod tests {
         let p = PackedBf16::pack(&wt, k, n, n, 1).unwrap();
         // NaN: an output the kernel leaves unwritten fails.
         let mut got = vec![f32::NAN; rows * n];
-        linear(&mut got, &x, &p, false, 1).unwrap();
+        linear(&mut got, &x, &p, Start::Overwrite, 1).unwrap();
         for r in 0..rows {
             for j in 0..n {
                 let want: f32 = (0..k).map(|i| x[r * k + i] * wt[i * n + j]).sum();
@@ -972,7 +1145,7 @@ mod tests {
         assert!(PackedBf16::pack(&[0.0; 5], 2, 3, 1, 2).is_none());
         if available() {
             let mut dst = vec![0f32; 4];
-            assert!(linear(&mut dst, &[0.0; 4], &p, false, 1).is_err());
+            assert!(linear(&mut dst, &[0.0; 4], &p, Start::Overwrite, 1).is_err());
         }
     }
 }

@@ -421,16 +421,17 @@ fn linear(
 ) -> candle_core::Result<()> {
     let out = w.len().checked_div(inp).unwrap_or(0);
     let rows = dst.len().checked_div(out).unwrap_or(0);
-    if let Some(b) = bias {
-        fill_rows(dst, b);
-    }
     if let Weight::Bf16(p) = w {
         if p.k() != inp {
             return Err(extent_error("bf16 weight"));
         }
         let threads = candle_core::utils::get_num_threads();
-        return crate::amx::linear(dst, x, p, bias.is_some(), threads)
-            .map_err(candle_core::Error::Msg);
+        // The bias enters as each output is stored.
+        let start = bias.map_or(crate::amx::Start::Overwrite, crate::amx::Start::Bias);
+        return crate::amx::linear(dst, x, p, start, threads).map_err(candle_core::Error::Msg);
+    }
+    if let Some(b) = bias {
+        fill_rows(dst, b);
     }
     if let Weight::Panels(p, _) = w {
         if p.inp() != inp || p.out() != out {
@@ -911,14 +912,19 @@ pub(crate) fn conv3x3_bf16(
     zero_padding(&mut padded, cin, (b, ph, pw));
     pad_parts(&mut padded, parts, (b, h, wd), crate::amx::to_bf16);
     let mut acc = Scratch::<f32>::stale(m * out);
-    fill_rows(&mut acc, bias);
     let threads = candle_core::utils::get_num_threads();
-    for (ky, wk) in w.iter().enumerate() {
-        let a = padded
-            .get(ky * pw * cin..)
-            .ok_or_else(|| extent_error("convolution input"))?;
-        crate::amx::matmul(&mut acc, a, cin, wk, true, threads).map_err(candle_core::Error::Msg)?;
-    }
+    // The three kernel rows are the same padded copy `pw` positions apart, summed in one pass
+    // with the bias.
+    let terms = [(0, &w[0]), (pw * cin, &w[1]), (2 * pw * cin, &w[2])];
+    crate::amx::matmul_terms(
+        &mut acc,
+        &padded,
+        cin,
+        &terms,
+        crate::amx::Start::Bias(bias),
+        threads,
+    )
+    .map_err(candle_core::Error::Msg)?;
     unpad_out(dst, &acc, (b, h, wd), relu);
     Ok(())
 }
