@@ -653,10 +653,12 @@ impl RowGroup {
                     s1[r][0] = _mm512_add_ps(s1[r][0], s1[r][ch]);
                 }
             }
+            // The second half's pointers may lie past the output or the bias when `nc ≤ 16`:
+            // formed with `wrapping_add`, only ever used under an all-zero mask then.
             let bias = match self.start {
                 Epilogue::Bias(b) => Some((
                     _mm512_maskz_loadu_ps(m0, b),
-                    _mm512_maskz_loadu_ps(m1, b.add(TILE_ROWS)),
+                    _mm512_maskz_loadu_ps(m1, b.wrapping_add(TILE_ROWS)),
                 )),
                 _ => None,
             };
@@ -665,14 +667,14 @@ impl RowGroup {
                 let (mut y0, mut y1) = (s0[r][0], s1[r][0]);
                 if let Epilogue::Accumulate = self.start {
                     y0 = _mm512_add_ps(y0, _mm512_maskz_loadu_ps(m0, cr));
-                    y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, cr.add(TILE_ROWS)));
+                    y1 = _mm512_add_ps(y1, _mm512_maskz_loadu_ps(m1, cr.wrapping_add(TILE_ROWS)));
                 }
                 if let Some((b0, b1)) = bias {
                     y0 = _mm512_add_ps(b0, y0);
                     y1 = _mm512_add_ps(b1, y1);
                 }
                 _mm512_mask_storeu_ps(cr, m0, y0);
-                _mm512_mask_storeu_ps(cr.add(TILE_ROWS), m1, y1);
+                _mm512_mask_storeu_ps(cr.wrapping_add(TILE_ROWS), m1, y1);
             }
         }
     }
