@@ -624,27 +624,35 @@ impl RowGroup {
                     }
                 }
             }
+            // Every pair of one term: whole rounds of `CH` chains, then the rest from chain 0.
+            #[inline(always)]
+            unsafe fn term<const N: usize, const CH: usize, const TWO: bool>(
+                a: *const u16,
+                a_rs: usize,
+                b: [*const u16; 2],
+                pairs: usize,
+                s0: &mut [[__m512; CH]; N],
+                s1: &mut [[__m512; CH]; N],
+            ) {
+                let whole = pairs / CH * CH;
+                // SAFETY: as the caller's block.
+                unsafe {
+                    for p0 in (0..whole).step_by(CH) {
+                        for ch in 0..CH {
+                            step::<N, CH, TWO>(a, a_rs, b, p0 + ch, ch, s0, s1);
+                        }
+                    }
+                    for p in whole..pairs {
+                        step::<N, CH, TWO>(a, a_rs, b, p, p - whole, s0, s1);
+                    }
+                }
+            }
             for t in &self.terms[..self.n_terms] {
                 let (a, b, pairs) = (a.add(t.a_off), t.b, t.pairs);
-                let whole = pairs / CH * CH;
                 if two {
-                    for p0 in (0..whole).step_by(CH) {
-                        for ch in 0..CH {
-                            step::<N, CH, true>(a, self.a_rs, b, p0 + ch, ch, &mut s0, &mut s1);
-                        }
-                    }
-                    for p in whole..pairs {
-                        step::<N, CH, true>(a, self.a_rs, b, p, p - whole, &mut s0, &mut s1);
-                    }
+                    term::<N, CH, true>(a, self.a_rs, b, pairs, &mut s0, &mut s1);
                 } else {
-                    for p0 in (0..whole).step_by(CH) {
-                        for ch in 0..CH {
-                            step::<N, CH, false>(a, self.a_rs, b, p0 + ch, ch, &mut s0, &mut s1);
-                        }
-                    }
-                    for p in whole..pairs {
-                        step::<N, CH, false>(a, self.a_rs, b, p, p - whole, &mut s0, &mut s1);
-                    }
+                    term::<N, CH, false>(a, self.a_rs, b, pairs, &mut s0, &mut s1);
                 }
             }
             for r in 0..N {
@@ -847,13 +855,12 @@ pub(crate) fn matmul_terms(
                         let nc = BLOCK.min(n - nb * BLOCK);
                         let d = out[rb * n + nb * BLOCK..].as_mut_ptr();
                         if nr == BLOCK && nc == BLOCK {
-                            // SAFETY: the configuration above is loaded on this thread; `ab` holds
-                            // `31 · a_rs + kp` values (`a.len() ≥ operand_len`, checked above, and
-                            // this block starts at a multiple of 32 rows below `rows`);
-                            // `nb < np / 32`; the 32 × 32
-                            // block of `out` at row `rb`, column `nb · 32`, rows `n ≥ 32` apart,
-                            // is inside `out` (32 whole rows and columns remain) and borrowed
-                            // exclusively.
+                            // SAFETY: the configuration above is loaded on this thread; `ab`
+                            // holds `31 · a_rs + kp` values (`a.len() ≥ off + operand_len`,
+                            // checked above, and this block starts at a multiple of 32 rows
+                            // below `rows`); `nb < np / 32`; the 32 × 32 block of `out` at
+                            // row `rb`, column `nb · 32`, rows `n ≥ 32` apart, is inside `out`
+                            // (32 whole rows and columns remain) and borrowed exclusively.
                             unsafe { block_32x32(ab, a_rs, w, nb, d, n, acc) };
                             continue;
                         }

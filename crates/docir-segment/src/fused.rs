@@ -800,9 +800,6 @@ pub(crate) fn conv3x3(
     Ok(())
 }
 
-/// Copies the channel parts of pixel-major images `[b × h × w × c]` side by side into the
-/// zero-padded pixel rows of `padded` (`(h + 2) × (w + 2)` per image, `Σc` per pixel), each
-/// pixel's part through `put` (a copy, or a rounding to bf16).
 /// Zeroes what [`pad_parts`] does not write in a padded buffer of `cin` values per position
 /// (`b` images of `ph × pw` positions, then a tail): the border positions and the tail.
 fn zero_padding<T: Copy + Default>(
@@ -824,6 +821,9 @@ fn zero_padding<T: Copy + Default>(
     }
 }
 
+/// Copies the channel parts of pixel-major images `[b × h × w × c]` side by side into the
+/// zero-padded pixel rows of `padded` (`(h + 2) × (w + 2)` per image, `Σc` per pixel), each
+/// pixel's part through `put` (a copy, or a rounding to bf16).
 fn pad_parts<T>(
     padded: &mut [T],
     parts: &[(&[f32], usize)],

@@ -248,21 +248,14 @@ impl Segmenter {
         let x = Tensor::cat(&inputs, 0)?;
         let logits = self.logits(&x)?;
         let (iw, ih) = (self.cfg.input_width, self.cfg.input_height);
-        let mut out = Vec::with_capacity(frames.len());
-        let k = logits.dim(3)?;
-        let per_image = ih * iw * k;
-        let fast = logits.device().is_cpu() && logits.dtype() == DType::F32;
-        let logits_cpu = if fast {
-            Some(logits.contiguous()?)
-        } else {
-            None
-        };
-        if let Some(l) = &logits_cpu {
+        if logits.device().is_cpu() && logits.dtype() == DType::F32 {
+            let k = logits.dim(3)?;
+            let l = logits.contiguous()?;
             let guard = [l.storage_and_layout()];
             if let Some(s) = crate::fused::cpu_f32_slices(&guard) {
                 return Ok(frames
                     .iter()
-                    .zip(s[0].chunks_exact(per_image))
+                    .zip(s[0].chunks_exact(ih * iw * k))
                     .map(|(&(_, w, h), l)| Segmentation {
                         width: w,
                         height: h,
@@ -272,6 +265,7 @@ impl Segmenter {
                     .collect());
             }
         }
+        let mut out = Vec::with_capacity(frames.len());
         for (i, &(_, w, h)) in frames.iter().enumerate() {
             let l = logits.narrow(0, i, 1)?;
             let l = if (w, h) == (iw, ih) {
