@@ -360,7 +360,7 @@ fn go_home_reaches_the_start_pose_through_the_envelope_at_the_period() {
 }
 
 #[test]
-fn per_view_segmenters_agree_on_one_thread_and_two() {
+fn segmentations_agree_on_one_thread_and_two() {
     let robot = sim_robot(0);
     let obs = robot.reset(8).unwrap();
     let classes = docir::segment::sim_export::sim_class_list(&env_config().palette).unwrap();
@@ -373,11 +373,16 @@ fn per_view_segmenters_agree_on_one_thread_and_two() {
     masks.set_parallel(false);
     let one = masks.segment([&obs.base, &obs.wrist]).unwrap();
     assert_eq!(one, two);
-    // The two views went through different models.
-    let shared = LearnedMasks::shared(make(1))
-        .segment([&obs.base, &obs.wrist])
-        .unwrap();
-    assert_eq!(shared[0], one[0]);
+    // One model for both views: a view per thread (the default) or both in one batch give
+    // the same ids; its base view is the per-view pair's (the same model), its wrist view
+    // not (the pair's wrist model is another).
+    let mut shared = LearnedMasks::shared(make(1));
+    let threads = shared.segment([&obs.base, &obs.wrist]).unwrap();
+    shared.set_parallel(false);
+    let batch = shared.segment([&obs.base, &obs.wrist]).unwrap();
+    assert_eq!(threads, batch);
+    assert_eq!(threads[0], one[0]);
+    assert_ne!(threads[1], one[1]);
 }
 
 #[test]

@@ -91,9 +91,10 @@ impl LearnedMasks {
         }
     }
 
-    /// With a segmenter per view, run the two on two threads (default) or one after the
-    /// other. The two small models each leave most of a core idle in their many small
-    /// kernels; side by side they take little more than one of them.
+    /// Segment the two views on two threads (default), or one after the other (one batch of
+    /// two when one model serves both views). The small models each leave most of a core
+    /// idle in their many small kernels; side by side they take little more than one of
+    /// them.
     pub fn set_parallel(&mut self, parallel: bool) {
         self.parallel = parallel;
     }
@@ -173,8 +174,14 @@ impl Perception for LearnedMasks {
     fn segment(&mut self, views: [&View; 2]) -> Result<[Segmented; 2], DeployError> {
         let [b, w] = views;
         match &self.wrist {
-            Some(wrist) if self.parallel => {
+            // One model for both views (the paper's) also runs a view per thread: as one
+            // batch of two its products, norms and heads were a pool hand-off each (p50 45–60
+            // ms on two threads for ViT-S/14, against 31 ms a view per thread). Both threads
+            // read the same weights at about the same time, so the second mostly finds them
+            // in the shared cache.
+            wrist if self.parallel => {
                 let base = &self.base;
+                let wrist = wrist.as_ref().unwrap_or(base);
                 let (sb, sw) = std::thread::scope(|s| {
                     let h = s.spawn(|| wrist.segment(&w.rgb, w.width, w.height));
                     (base.segment(&b.rgb, b.width, b.height), h.join())
