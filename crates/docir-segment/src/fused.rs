@@ -322,6 +322,11 @@ fn matmul(
     if k > 0 && (a.data.len() <= last(m, a.rs, k, a.cs) || b.data.len() <= last(k, b.rs, n, b.cs)) {
         return Err(extent_error("operand"));
     }
+    if let Parallelism::Rayon(t) = par {
+        if t >= 2 && n >= SPLIT_COLS * t && m * n * k >= SPLIT_MIN_WORK {
+            return matmul_columns(dst, dst_rs, acc, a, b, (m, n, k), scale, t);
+        }
+    }
     // SAFETY: every element read or written is inside its slice (checked above: the largest
     // offsets `(rows-1)·rs + (cols-1)·cs` are below the lengths, strides are non-negative);
     // `dst` is an exclusive borrow, so it overlaps neither operand, and `dst_rs ≥ n` keeps
@@ -349,6 +354,80 @@ fn matmul(
             par,
         );
     }
+    Ok(())
+}
+
+/// Columns per thread below which [`matmul`] leaves the split to `gemm` (and a multiple of
+/// which each thread's share is).
+const SPLIT_COLS: usize = 32;
+/// Multiply-adds below which [`matmul`] leaves the split to `gemm`.
+const SPLIT_MIN_WORK: usize = 1 << 21;
+
+/// The output's address, shared by tasks that write disjoint column ranges of it.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: `matmul_columns` hands each task its own columns of the output, so no two tasks
+// write the same element, and the output outlives them (the call waits for all of them).
+unsafe impl Send for SharedOut {}
+// SAFETY: as for `Send`.
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// The address (a method, so that a closure captures the whole `Send` wrapper).
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// [`matmul`] over `threads` tasks that each take every row and a run of the output's
+/// columns, one single-threaded `gemm` call each. At a fine-tuning step's shapes (520 or 2,056
+/// rows) `gemm`'s own split gained 1.57–1.79× from the second thread, this one 1.81–1.89×
+/// (the fc2 forward 1.57 → 1.89×). `gemm` computes each output the same whichever columns
+/// share its call (same bits, test `products_are_the_same_on_any_thread_count`), so the
+/// values do not depend on the thread count. The caller has checked the extents.
+#[allow(clippy::too_many_arguments)]
+fn matmul_columns(
+    dst: &mut [f32],
+    dst_rs: usize,
+    acc: bool,
+    a: Mat<'_>,
+    b: Mat<'_>,
+    (m, n, k): (usize, usize, usize),
+    scale: f32,
+    threads: usize,
+) -> candle_core::Result<()> {
+    let per = n.div_ceil(threads).div_ceil(16) * 16;
+    let out = SharedOut(dst.as_mut_ptr());
+    (0..n.div_ceil(per)).into_par_iter().for_each(|t| {
+        let c0 = t * per;
+        let nc = per.min(n - c0);
+        // SAFETY: as in `matmul` (its extent checks cover the whole product): columns `c0 ..
+        // c0 + nc` of `dst` and of `b` lie inside the ones checked there, `dst`'s rows are
+        // `dst_rs ≥ n` apart, and no other task writes these columns.
+        unsafe {
+            gemm::gemm(
+                m,
+                nc,
+                k,
+                out.ptr().add(c0),
+                1,
+                dst_rs as isize,
+                acc,
+                a.data.as_ptr(),
+                a.cs as isize,
+                a.rs as isize,
+                b.data.as_ptr().add(c0 * b.cs),
+                b.cs as isize,
+                b.rs as isize,
+                1.0,
+                scale,
+                false,
+                false,
+                false,
+                Parallelism::None,
+            );
+        }
+    });
     Ok(())
 }
 
@@ -2042,5 +2121,186 @@ pub(crate) mod test_access {
         bf16: bool,
     ) -> candle_core::Result<()> {
         super::attention(out, qkv, b, n, c, heads, bf16)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn products_are_the_same_on_any_thread_count() {
+        // Non-integer values (another order of the sums would round differently), both
+        // operand layouts of training (x · wᵀ, g · w, gᵀ · x), a strided destination, a
+        // scale, accumulating and not; column counts that do not divide into 16s.
+        let vals = |n: usize, seed: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| (((i * 37 + seed * 11) % 101) as f32 - 50.0) / 51.0)
+                .collect()
+        };
+        for (m, n, k) in [(520, 1152, 384), (130, 200, 96), (257, 1000, 64)] {
+            let a_rm = vals(m * k, 1);
+            let a_t = vals(k * m, 2);
+            let w = vals(n * k, 3);
+            let rs = n + 5;
+            for (a, b) in [
+                (
+                    Mat {
+                        data: &a_rm,
+                        rs: k,
+                        cs: 1,
+                    },
+                    Mat {
+                        data: &w,
+                        rs: 1,
+                        cs: k,
+                    },
+                ),
+                (
+                    Mat {
+                        data: &a_rm,
+                        rs: k,
+                        cs: 1,
+                    },
+                    Mat {
+                        data: &w,
+                        rs: n,
+                        cs: 1,
+                    },
+                ),
+                (
+                    Mat {
+                        data: &a_t,
+                        rs: 1,
+                        cs: m,
+                    },
+                    Mat {
+                        data: &w,
+                        rs: n,
+                        cs: 1,
+                    },
+                ),
+            ] {
+                for acc in [false, true] {
+                    let run = |par| {
+                        let mut d = vals(m * rs, 4);
+                        matmul(&mut d, rs, acc, a, b, (m, n, k), 0.75, par).unwrap();
+                        d.iter().map(|v| v.to_bits()).collect::<Vec<u32>>()
+                    };
+                    let one = run(Parallelism::None);
+                    for t in [2, 3, 4] {
+                        assert_eq!(run(Parallelism::Rayon(t)), one, "{m}x{n}x{k}, {t} threads");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The column split against `gemm`'s own on two threads at a 112² fine-tuning step's
+    /// shapes (batch 8: 520 rows), best of 30 rounds of 5 calls each, GFLOP/s:
+    /// `RAYON_NUM_THREADS=2 cargo test --release -p docir-segment --lib split_product_rates -- --ignored --nocapture`
+    #[test]
+    #[ignore = "timing: run by hand"]
+    fn split_product_rates() {
+        let vals = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 51.0)
+                .collect()
+        };
+        // (m, n, k, b given as [n × k], a given transposed): qkv and fc2 forward (x · wᵀ),
+        // fc2's input gradient (g · w), fc1's weight gradient (gᵀ · x).
+        for (m, n, k, bt, at, name) in [
+            (520, 1152, 384, true, false, "qkv forward"),
+            (520, 384, 1536, true, false, "fc2 forward"),
+            (520, 1536, 384, false, false, "fc2 input gradient"),
+            (1536, 384, 520, false, true, "fc1 weight gradient"),
+        ] {
+            let (av, bv) = (vals(m * k), vals(n * k));
+            let a = if at {
+                Mat {
+                    data: &av,
+                    rs: 1,
+                    cs: m,
+                }
+            } else {
+                Mat {
+                    data: &av,
+                    rs: k,
+                    cs: 1,
+                }
+            };
+            let b = if bt {
+                Mat {
+                    data: &bv,
+                    rs: 1,
+                    cs: k,
+                }
+            } else {
+                Mat {
+                    data: &bv,
+                    rs: n,
+                    cs: 1,
+                }
+            };
+            let mut d = vec![0f32; m * n];
+            let mut best = [f64::MAX; 3];
+            for _ in 0..30 {
+                for (mode, slot) in best.iter_mut().enumerate() {
+                    let t = std::time::Instant::now();
+                    for _ in 0..5 {
+                        match mode {
+                            0 => matmul(&mut d, n, false, a, b, (m, n, k), 1.0, Parallelism::None),
+                            // SAFETY: `d` holds m × n floats, rows n apart; the operands'
+                            // extents are those `matmul` checks (the same views).
+                            1 => unsafe {
+                                gemm::gemm(
+                                    m,
+                                    n,
+                                    k,
+                                    d.as_mut_ptr(),
+                                    1,
+                                    n as isize,
+                                    false,
+                                    a.data.as_ptr(),
+                                    a.cs as isize,
+                                    a.rs as isize,
+                                    b.data.as_ptr(),
+                                    b.cs as isize,
+                                    b.rs as isize,
+                                    1.0,
+                                    1.0,
+                                    false,
+                                    false,
+                                    false,
+                                    Parallelism::Rayon(2),
+                                );
+                                Ok(())
+                            },
+                            _ => matmul(
+                                &mut d,
+                                n,
+                                false,
+                                a,
+                                b,
+                                (m, n, k),
+                                1.0,
+                                Parallelism::Rayon(2),
+                            ),
+                        }
+                        .unwrap();
+                    }
+                    *slot = slot.min(t.elapsed().as_secs_f64() / 5.0);
+                }
+            }
+            let gf = 2.0 * (m * n * k) as f64 / 1e9;
+            println!(
+                "{name:20} one thread {:.0} | gemm's split {:.0} ({:.2}×) | column split {:.0} ({:.2}×) GFLOP/s",
+                gf / best[0],
+                gf / best[1],
+                best[0] / best[1],
+                gf / best[2],
+                best[0] / best[2]
+            );
+        }
     }
 }
