@@ -2,7 +2,7 @@
 //! domain-randomised sim dataset, and measure latency.
 //!
 //! ```text
-//! cargo run --release --example segment -- finetune --data DIR --out DIR [--backbone FILE] [--config small|vits14] [--interpolate-offset original|hf|N]
+//! cargo run --release --example segment -- finetune --data DIR [--data DIR] --out DIR [--backbone FILE] [--config small|vits14] [--interpolate-offset original|hf|N]
 //! cargo run --release --example segment -- eval --checkpoint DIR --data DIR
 //! cargo run --release --example segment -- predict --checkpoint DIR --image PNG --out PNG
 //! cargo run --release --example segment -- convert --frames DIR --masks DIR --classes FILE --out DIR [--size WxH]
@@ -45,9 +45,10 @@ enum Preset {
 enum Cmd {
     /// Train a segmenter; keeps the best checkpoint (held-out mIoU) in --out.
     Finetune {
-        /// Dataset folder (images/, labels/, classes.toml).
-        #[arg(long)]
-        data: PathBuf,
+        /// Dataset folder (images/, labels/, classes.toml). Repeat it to train one model on
+        /// several, e.g. the base and the wrist camera's frames (the same classes and size).
+        #[arg(long, required = true)]
+        data: Vec<PathBuf>,
         /// Output checkpoint folder (also metrics.csv, train_config.json).
         #[arg(long)]
         out: PathBuf,
@@ -264,7 +265,11 @@ fn main() -> Result<()> {
             seed,
             quiet,
         } => {
-            let ds = Dataset::load(&data)?;
+            let ds = Dataset::merge(
+                data.iter()
+                    .map(Dataset::load)
+                    .collect::<docir_segment::Result<Vec<_>>>()?,
+            )?;
             let mut cfg = config_for(config, ds.classes.clone(), ds.width, ds.height)?;
             if let Some(o) = interpolate_offset.as_deref() {
                 let offset = match o {

@@ -306,6 +306,33 @@ impl Dataset {
         })
     }
 
+    /// Several datasets as one, their frames in the order given: e.g. the base and the wrist
+    /// camera's frames for one segmenter of both views (the paper fine-tunes one ViT-S on both).
+    /// [`Dataset::root`] is the first part's.
+    ///
+    /// # Errors
+    /// [`SegmentError::InvalidConfig`] for no parts, or a part whose class list differs from the
+    /// first's (both folders named); [`SegmentError::WrongSize`] for a part whose frames have
+    /// another size than the first's (its first image named).
+    pub fn merge(parts: Vec<Dataset>) -> Result<Self> {
+        let mut parts = parts.into_iter();
+        let Some(mut all) = parts.next() else {
+            return Err(SegmentError::InvalidConfig("no dataset to merge".into()));
+        };
+        for p in parts {
+            if p.classes != all.classes {
+                return Err(SegmentError::InvalidConfig(format!(
+                    "datasets {} and {} have different class lists",
+                    all.root.display(),
+                    p.root.display()
+                )));
+            }
+            p.check_size(all.width, all.height)?;
+            all.frames.extend(p.frames);
+        }
+        Ok(all)
+    }
+
     /// Number of frames.
     pub fn len(&self) -> usize {
         self.frames.len()
@@ -401,6 +428,35 @@ mod tests {
         let e = ds.check_size(16, 16).unwrap_err().to_string();
         assert!(
             e.contains("f000.png") && e.contains("8x6") && e.contains("16x16"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn datasets_merge_in_order_and_refuse_other_classes_or_sizes() {
+        let (a, b) = (tmp_dir("ds-merge-a"), tmp_dir("ds-merge-b"));
+        write_small(&a, 2);
+        write_small(&b, 3);
+        let (da, db) = (Dataset::load(&a).unwrap(), Dataset::load(&b).unwrap());
+        let m = Dataset::merge(vec![da.clone(), db.clone()]).unwrap();
+        assert_eq!((m.len(), m.width, m.height, &m.root), (5, 8, 6, &a));
+        assert_eq!(m.frames[..2], da.frames[..]);
+        assert_eq!(m.frames[2..], db.frames[..]);
+        assert!(Dataset::merge(Vec::new()).is_err());
+        let mut other = db.clone();
+        other.classes.class.swap(1, 2);
+        let e = Dataset::merge(vec![da.clone(), other])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("different class lists") && e.contains("ds-merge-b"),
+            "{e}"
+        );
+        let mut bigger = db;
+        bigger.width = 16;
+        let e = Dataset::merge(vec![da, bigger]).unwrap_err().to_string();
+        assert!(
+            e.contains("f000.png") && e.contains("16x6") && e.contains("8x6"),
             "{e}"
         );
     }
