@@ -175,10 +175,9 @@ impl Perception for LearnedMasks {
         let [b, w] = views;
         match &self.wrist {
             // One model for both views (the paper's) also runs a view per thread: as one
-            // batch of two its products, norms and heads were a pool hand-off each (p50 45–60
-            // ms on two threads for ViT-S/14, against 31 ms a view per thread). Both threads
-            // read the same weights at about the same time, so the second mostly finds them
-            // in the shared cache.
+            // batch of two on one thread it took 1.6× as long for ViT-S/14 (bf16 step p50
+            // 48–50 against 28–33 ms), and on two threads each of its products, norms and
+            // heads became a hand-off to the pool (p50 45–60 ms).
             wrist if self.parallel => {
                 let base = &self.base;
                 let wrist = wrist.as_ref().unwrap_or(base);
