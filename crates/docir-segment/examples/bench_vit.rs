@@ -19,11 +19,13 @@
 //! `--both-views` instead times the segmenter part of a deploy-loop step: both views (base
 //! and wrist, `--frame`² RGB each, the simulator cameras' 64² by default) segmented to ids
 //! at the frame size, with ViT-S/14 + the decoder at 112² and, for comparison, the small
-//! deploy segmenter at 64² (random weights: latency does not depend on them). Two ways, as
+//! deploy segmenter at 64² (random weights: latency does not depend on them). As
 //! `LearnedMasks` does them: a segmenter per view on two threads side by side
 //! (`per_view_threads`, the deploy default; with `RAYON_NUM_THREADS=1` each view gets one
-//! candle thread), and one segmenter with both views in one batch (`batched`; its backbone
-//! and its logits alone beside it, to split the time). 5 warm-up steps, then `--steps` timed
+//! candle thread), one segmenter for both views, a view per thread (`one_model_view_threads`,
+//! the paper's setup), and one segmenter with both views in one batch (`batched`, what
+//! `--serial-segmentation` does with one model; its backbone and its logits alone beside it,
+//! to split the time). 5 warm-up steps, then `--steps` timed
 //! ones; p50 / p99 / max wall ms per step and the mean CPU ms of all threads per step (on a
 //! loaded machine wall time includes waiting for a core), and a JSON object as the last line.
 //!
@@ -265,16 +267,20 @@ fn both_views(a: &Args) -> Result<()> {
             agreement = Some(same as f64 / all.max(1) as f64);
         }
         let (base, wrist) = (&base, &wrist);
-        let per_view = || -> Result<()> {
+        // A view per thread, as `LearnedMasks` runs them: with a model per view, or with one
+        // model for both (the paper's setup).
+        let view_per_thread = |bm: &Segmenter, wm: &Segmenter| -> Result<()> {
             let (b, w) = std::thread::scope(|s| {
-                let h = s.spawn(|| wrist.segment(&wrist_rgb, f, f));
-                (base.segment(&base_rgb, f, f), h.join())
+                let h = s.spawn(|| wm.segment(&wrist_rgb, f, f));
+                (bm.segment(&base_rgb, f, f), h.join())
             });
             let w = w.map_err(|_| SegmentError::InvalidConfig("wrist thread panicked".into()))?;
             b?;
             w?;
             Ok(())
         };
+        let per_view = || view_per_thread(base, wrist);
+        let shared = || view_per_thread(base, base);
         let batched = || -> Result<()> {
             base.segment_batch(&[(&base_rgb, f, f), (&wrist_rgb, f, f)])?;
             Ok(())
@@ -295,8 +301,9 @@ fn both_views(a: &Args) -> Result<()> {
             base.logits(&x)?;
             Ok(())
         };
-        let modes: [(&str, &dyn Fn() -> Result<()>); 4] = [
+        let modes: [(&str, &dyn Fn() -> Result<()>); 5] = [
             ("per_view_threads", &per_view),
+            ("one_model_view_threads", &shared),
             ("batched", &batched),
             ("batched_backbone_only", &backbone),
             ("batched_logits_only", &logits),
