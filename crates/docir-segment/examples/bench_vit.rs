@@ -25,9 +25,9 @@
 //! candle thread), one segmenter for both views, a view per thread (`one_model_view_threads`,
 //! the paper's setup), and one segmenter with both views in one batch (`batched`, what
 //! `--serial-segmentation` does with one model; its backbone and its logits alone beside it,
-//! to split the time). 5 warm-up steps, then `--steps` timed
-//! ones; p50 / p99 / max wall ms per step and the mean CPU ms of all threads per step (on a
-//! loaded machine wall time includes waiting for a core), and a JSON object as the last line.
+//! to split the time). 5 warm-up steps, then `--steps` timed ones; p50 / p99 / max wall ms
+//! per step and the mean CPU ms of all threads per step (on a loaded machine wall time
+//! includes waiting for a core), and a JSON object as the last line.
 //!
 //! `--backward N` instead times a fine-tuning step's backbone part as `segment finetune
 //! --train last:N` runs it: the first blocks once, without gradient (their output is
