@@ -370,7 +370,10 @@ fn matmul_train(
 ) -> candle_core::Result<()> {
     if crate::panels::available() && a.cs == 1 && m >= 48 && k > 0 {
         if let Some(p) = crate::panels::PackedF32::pack_mat(b.data, (b.rs, b.cs), (k, n)) {
-            let threads = candle_core::utils::get_num_threads();
+            let threads = match par {
+                Parallelism::Rayon(t) => t.max(1),
+                _ => 1,
+            };
             return crate::panels::matmul(dst, dst_rs, acc, a.data, a.rs, m, &p, scale, threads)
                 .map_err(candle_core::Error::Msg);
         }
@@ -1329,6 +1332,11 @@ fn linear_train_forward(
 
 /// The backward of [`linear_train_forward`] for the output gradient `g[rows × out]`:
 /// `dx = g · w` (if asked), `dw = gᵀ · x` (written), `db += Σ_rows g`.
+///
+/// With several threads the two products run side by side, each on one thread: they have the
+/// same multiply-adds, and neither then splits its rows or columns, which at a 112² batch's
+/// 520 rows gained the second thread only 1.3–1.5× (`gemm`'s split). Each product's values do
+/// not depend on how many threads compute it, so the result is the same bits either way.
 #[allow(clippy::too_many_arguments)]
 fn linear_train_backward(
     dx: Option<&mut [f32]>,
@@ -1339,7 +1347,7 @@ fn linear_train_backward(
     g: &[f32],
     (rows, inp, out): (usize, usize, usize),
 ) -> candle_core::Result<()> {
-    if let Some(dx) = dx {
+    let input_grad = |dx: &mut [f32], par| {
         matmul_train(
             dx,
             inp,
@@ -1348,20 +1356,38 @@ fn linear_train_backward(
             m(w, inp, 1),
             (rows, inp, out),
             1.0,
-            parallelism(),
-        )?;
-    }
+            par,
+        )
+    };
     // gᵀ · x reads g transposed: always `gemm` (see `matmul_train`).
-    matmul(
-        dw,
-        inp,
-        false,
-        m(g, 1, out),
-        m(x, inp, 1),
-        (out, inp, rows),
-        1.0,
-        parallelism(),
-    )?;
+    let weight_grad = |dw: &mut [f32], par| {
+        matmul(
+            dw,
+            inp,
+            false,
+            m(g, 1, out),
+            m(x, inp, 1),
+            (out, inp, rows),
+            1.0,
+            par,
+        )
+    };
+    match (dx, parallelism()) {
+        (Some(dx), Parallelism::Rayon(t)) if t >= 2 && rayon::current_num_threads() >= 2 => {
+            let (a, b) = rayon::join(
+                || input_grad(dx, Parallelism::None),
+                || weight_grad(dw, Parallelism::None),
+            );
+            a?;
+            b?;
+        }
+        (dx, par) => {
+            if let Some(dx) = dx {
+                input_grad(dx, par)?;
+            }
+            weight_grad(dw, par)?;
+        }
+    }
     column_sums_par(db, g);
     Ok(())
 }

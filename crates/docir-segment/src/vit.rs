@@ -1018,16 +1018,31 @@ mod fused_tests {
                 .unwrap();
             (bits(&f[0]), g)
         };
-        let ((fa, ga), (fb, gb)) = (run(true), run(false));
-        assert_eq!(fa, fb, "block outputs differ");
+        // On two threads a layer's two backward products run side by side, on one in turn:
+        // the same bits either way.
+        let on = |threads: usize, block_op: bool| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| run(block_op))
+        };
+        let (fa, ga) = on(2, true);
         assert!(vars.len() > 20);
-        for (name, v) in &vars {
-            let (a, b) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
-            assert_eq!(
-                bits(a.unwrap()),
-                bits(b.unwrap()),
-                "{name}: gradient differs"
-            );
+        for (what, (fb, gb)) in [
+            ("a node per layer", on(2, false)),
+            ("one thread", on(1, true)),
+            ("a node per layer on one thread", on(1, false)),
+        ] {
+            assert_eq!(fa, fb, "block outputs differ ({what})");
+            for (name, v) in &vars {
+                let (a, b) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
+                assert_eq!(
+                    bits(a.unwrap()),
+                    bits(b.unwrap()),
+                    "{name}: gradient differs ({what})"
+                );
+            }
         }
     }
 
