@@ -96,6 +96,15 @@ enum Cmd {
         eval_every: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Split each batch into this many shards, each forward and backward on its own
+        /// thread (0: one per thread). The gradient is the batch's; its rounding depends on
+        /// the count, so fix it to get the same bits on machines with other core counts.
+        #[arg(long, default_value_t = 0)]
+        shards: usize,
+        /// Trained backbone blocks' products in bf16 with f32 sums (mixed precision; AMX or
+        /// AVX-512 BF16 CPUs, else f32).
+        #[arg(long)]
+        bf16_training: bool,
         /// Hide the progress bar.
         #[arg(long)]
         quiet: bool,
@@ -238,6 +247,11 @@ fn main() -> Result<()> {
     // Training makes large tensors afresh every step: keep glibc from unmapping and faulting
     // them in again (the fine-tuning backward: 230 -> 204 ms a step, docs/BENCHMARKS.md).
     docir_policy::tune_allocator();
+    // A batch's shards train side by side on their own threads: one malloc arena (a thread's
+    // own arena unmapped and faulted in its buffers every step) and candle's element-wise ops
+    // on the calling thread (its shared pool serialised the shards' ops).
+    docir_policy::one_malloc_arena();
+    docir_policy::candle_ops_inline();
     let args = Args::parse();
     if let Some(t) = args.threads {
         // Before candle or rayon start any thread pool.
@@ -263,6 +277,8 @@ fn main() -> Result<()> {
             min_crop,
             eval_every,
             seed,
+            shards,
+            bf16_training,
             quiet,
         } => {
             let ds = Dataset::merge(
@@ -322,6 +338,8 @@ fn main() -> Result<()> {
                 eval_every,
                 seed,
                 progress: !quiet,
+                shards,
+                bf16_training,
                 ..TrainConfig::default()
             };
             eprintln!(

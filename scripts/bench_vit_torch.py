@@ -107,15 +107,24 @@ def backward(m, a):
             t = torch.cat([m.cls_token.expand(b, -1, -1), t], 1) + m.pos(h // m.patch, w // m.patch)
             tok = m.blocks[:first](t)
 
-        def step():
+        def step(bf16=False):
             for p in trained:
                 p.grad = None
-            out = m.norm(m.blocks[first:](tok))[:, 1:]
-            out.square().mean().backward()
+            # autocast: the linear layers' products in bf16, parameters and loss in f32.
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                out = m.norm(m.blocks[first:](tok))[:, 1:]
+                loss = out.float().square().mean()
+            loss.backward()
 
         ms = time_shape(lambda _x: step(), None, a.secs, a.reps)
-        print(f"| {s}² | {a.train_batch} | {n} | {ms:.1f} |", flush=True)
-        rows.append({"size": s, "batch": a.train_batch, "blocks": n, "ms_per_step": round(ms, 1)})
+        row = {"size": s, "batch": a.train_batch, "blocks": n, "ms_per_step": round(ms, 1)}
+        line = f"| {s}² | {a.train_batch} | {n} | {ms:.1f}"
+        if a.bf16:
+            ms_bf16 = time_shape(lambda _x: step(True), None, a.secs, a.reps)
+            row["ms_per_step_bf16"] = round(ms_bf16, 1)
+            line += f" (bf16 autocast: {ms_bf16:.1f})"
+        print(line + " |", flush=True)
+        rows.append(row)
     print(json.dumps({"impl": "torch", "bench": "backward", "torch": torch.__version__,
                       "model": "vits14", "threads": a.threads, "secs": a.secs, "reps": a.reps,
                       "results": rows}))

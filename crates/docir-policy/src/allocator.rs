@@ -26,6 +26,19 @@ pub fn tune_allocator() {
     });
 }
 
+/// Limits glibc's allocator to one arena (the main one, which [`tune_allocator`] keeps from
+/// unmapping freed blocks). For a process whose threads each make large buffers afresh, as
+/// the segmenter's data-parallel fine-tuning shards do: with an arena per thread, every step's
+/// buffers were unmapped and faulted in again (about 4,000 page faults a step against 70, a
+/// ViT-S/14 step at 112², docs/BENCHMARKS.md). A no-op on other allocators.
+pub fn one_malloc_arena() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters and takes plain integers.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 1);
+    }
+}
+
 /// Runs candle's element-wise ops on the calling thread (`CANDLE_NUM_THREADS=1`) unless the
 /// environment already sets that variable: for a process that trains or evaluates, first
 /// thing in `main`, before any tensor op (candle reads it once).

@@ -25,7 +25,7 @@ pub mod train;
 pub mod venv;
 
 pub use actor_critic::{ActionAndValue, ActorCritic, PolicyConfig};
-pub use allocator::{candle_ops_inline, tune_allocator};
+pub use allocator::{candle_ops_inline, one_malloc_arena, tune_allocator};
 pub use device::device;
 pub use error::{OutputComponent, PolicyError, Result};
 pub use obs::{CameraView, Method, ObsBatch, ObsEncoder, ObsSpec, ObsTensors};

@@ -36,7 +36,11 @@
 //! backward; batch `--train-batch` (8), at each `--sizes`; as `scripts/bench_vit_torch.py
 //! --backward N` does in PyTorch. With `--reference` the same step through a graph node per
 //! layer (`Vit::with_block_training_op(false)`, the same values) is timed too, the two
-//! alternated rep by rep.
+//! alternated rep by rep; with `--bf16` the step with the trained blocks' products in bf16
+//! (`Vit::set_bf16_training`, mixed precision; as `bench_vit_torch.py --backward N --bf16`
+//! under `torch.autocast`), alternated the same way. `--shards K` (1) splits the batch into K
+//! shards, each forward and backward on its own thread ([`docir_segment::Shards`], what
+//! `segment finetune --shards` does): the gradients are the batch's.
 //!
 //! `--bf16` adds, in both modes, ViT-S/14 with its block products in bf16 on AMX tiles or
 //! with AVX-512 BF16 (`Segmenter::set_bf16_products`; only where the CPU has either; the
@@ -50,7 +54,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use docir_segment::{
-    weights, ClassKind, ClassList, Result, SegmentError, Segmenter, SegmenterConfig, Vit, VitConfig,
+    weights, ClassKind, ClassList, Result, SegmentError, Segmenter, SegmenterConfig, Shards, Vit,
+    VitConfig,
 };
 
 struct Args {
@@ -58,6 +63,7 @@ struct Args {
     reps: usize,
     sizes: Vec<usize>,
     reference: bool,
+    shards: usize,
     both_views: bool,
     steps: usize,
     frame: usize,
@@ -73,6 +79,7 @@ fn parse() -> Result<Args> {
         reps: 3,
         sizes: vec![224, 112],
         reference: false,
+        shards: 1,
         both_views: false,
         steps: 400,
         frame: 64,
@@ -95,6 +102,7 @@ fn parse() -> Result<Args> {
                     .collect::<Result<_>>()?
             }
             "--reference" => a.reference = true,
+            "--shards" => a.shards = val()?.parse().map_err(|e| bad(format!("--shards: {e}")))?,
             "--both-views" => a.both_views = true,
             "--bf16" => a.bf16 = true,
             "--backward" => {
@@ -380,6 +388,20 @@ fn backward(a: &Args) -> Result<()> {
         .reference
         .then(|| Vit::new(&cfg, &params).map(|v| v.with_block_training_op(false)))
         .transpose()?;
+    if a.bf16 && !Vit::bf16_available() {
+        eprintln!(
+            "--bf16: this CPU has neither AMX-BF16 (granted by the OS) nor AVX-512 BF16: skipped"
+        );
+    }
+    let mixed = (a.bf16 && Vit::bf16_available())
+        .then(|| {
+            Vit::new(&cfg, &params).map(|mut v| {
+                v.set_bf16_training(true);
+                v
+            })
+        })
+        .transpose()?;
+    let shards = Shards::new(a.shards)?;
     let threads = candle_core::utils::get_num_threads();
     let mut rows = Vec::new();
     println!("| input | batch | blocks trained | candle ms / step (forward + backward) |");
@@ -389,11 +411,22 @@ fn backward(a: &Args) -> Result<()> {
         let x = Tensor::randn(0f32, 1f32, (b, 3, s, s), &dev)?;
         let (tok, _) = vit.run_blocks(&vit.embed(&x)?.detach(), 0, first, &[])?;
         let tok = tok.detach();
+        let p = cfg.patch_size;
+        // The mean square over the whole batch, each shard's part divided by the batch's count.
+        let count = (b * (s / p) * (s / p) * cfg.embed_dim) as f64;
+        let ranges = shards.ranges(b);
         let step = |vit: &Vit| -> Result<()> {
-            let (out, _) = vit.run_blocks(&tok, first, cfg.depth, &[])?;
-            let p = cfg.patch_size;
-            let loss = vit.to_grid(&out, s / p, s / p)?.sqr()?.mean_all()?;
-            let grads = loss.backward()?;
+            let (_, grads) = shards.backward(&vars, |i| {
+                let r = &ranges[i];
+                if r.is_empty() {
+                    return Ok(None);
+                }
+                let (out, _) =
+                    vit.run_blocks(&tok.narrow(0, r.start, r.len())?, first, cfg.depth, &[])?;
+                Ok(Some(
+                    (vit.to_grid(&out, s / p, s / p)?.sqr()?.sum_all()? / count)?,
+                ))
+            })?;
             // Every trained tensor got its gradient (else the step timed less than it says).
             if vars.iter().any(|v| grads.get(v.as_tensor()).is_none()) {
                 return Err(SegmentError::InvalidConfig(
@@ -404,6 +437,9 @@ fn backward(a: &Args) -> Result<()> {
         };
         for _ in 0..2 {
             step(&vit)?;
+            if let Some(m) = &mixed {
+                step(m)?;
+            }
         }
         let timed = |vit: &Vit| -> Result<f64> {
             let t = Instant::now();
@@ -414,25 +450,34 @@ fn backward(a: &Args) -> Result<()> {
             }
             Ok(t.elapsed().as_secs_f64() * 1e3 / k as f64)
         };
-        let (mut runs, mut runs_ref) = (Vec::new(), Vec::new());
+        let (mut runs, mut runs_ref, mut runs_bf16) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..a.reps.max(1) {
             runs.push(timed(&vit)?);
             if let Some(per_layer) = &per_layer {
                 runs_ref.push(timed(per_layer)?);
             }
+            if let Some(m) = &mixed {
+                runs_bf16.push(timed(m)?);
+            }
         }
         let ms = median(runs);
         let ms_ref = (!runs_ref.is_empty()).then(|| median(runs_ref));
-        match ms_ref {
-            Some(r) => println!("| {s}² | {b} | {n} | {ms:.1} (a node per layer: {r:.1}) |"),
-            None => println!("| {s}² | {b} | {n} | {ms:.1} |"),
+        let ms_bf16 = (!runs_bf16.is_empty()).then(|| median(runs_bf16));
+        let mut line = format!("| {s}² | {b} | {n} | {ms:.1}");
+        if let Some(r) = ms_ref {
+            line += &format!(" (a node per layer: {r:.1})");
         }
+        if let Some(r) = ms_bf16 {
+            line += &format!(" (bf16 products: {r:.1})");
+        }
+        println!("{line} |");
         rows.push(serde_json::json!({
             "size": s,
             "batch": b,
             "blocks": n,
             "ms_per_step": (ms * 10.0).round() / 10.0,
             "ms_per_step_per_layer_nodes": ms_ref.map(|r| (r * 10.0).round() / 10.0),
+            "ms_per_step_bf16": ms_bf16.map(|r| (r * 10.0).round() / 10.0),
         }));
     }
     println!(
@@ -442,6 +487,7 @@ fn backward(a: &Args) -> Result<()> {
             "bench": "backward",
             "model": "vits14",
             "threads": threads,
+            "shards": a.shards,
             "bf16_kernel": Vit::bf16_kernel(),
             "secs": a.secs,
             "reps": a.reps,
@@ -465,6 +511,18 @@ fn tune_allocator() {
     }
 }
 
+/// glibc's allocator limited to one arena, as `segment finetune` sets it
+/// (docir_policy::one_malloc_arena): a shard thread's own arena unmapped and faulted in its
+/// buffers again every step.
+#[allow(unsafe_code)]
+fn one_malloc_arena() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: as in `tune_allocator`.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 1);
+    }
+}
+
 fn main() -> Result<()> {
     tune_allocator();
     let a = parse()?;
@@ -472,6 +530,12 @@ fn main() -> Result<()> {
         return both_views(&a);
     }
     if a.backward > 0 {
+        // As `segment finetune` (docir_policy::candle_ops_inline): candle's element-wise ops on
+        // the calling thread, before any op reads the setting; an explicit value is kept.
+        if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+            std::env::set_var("CANDLE_NUM_THREADS", "1");
+        }
+        one_malloc_arena();
         return backward(&a);
     }
     let dev = Device::Cpu;

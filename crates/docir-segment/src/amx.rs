@@ -316,6 +316,11 @@ impl PackedBf16 {
         self.n
     }
 
+    /// Input width rounded up to whole tiles: the row stride of an operand for [`matmul`].
+    pub(crate) fn kp(&self) -> usize {
+        self.kp
+    }
+
     /// The B tile of 16-column block `nb` at 32-deep step `kb`.
     fn tile(&self, nb: usize, kb: usize) -> &[u16] {
         let tile = TILE_ROWS * TILE_K;
@@ -710,6 +715,50 @@ pub(crate) fn to_bf16(dst: &mut [u16], src: &[f32]) {
         }
     }
     generic(dst, src)
+}
+
+/// `dst[j · dst_rs + r] = bf16(src[r · cols + j])` for `r < rows`, `j < cols`, and zero
+/// from `rows` to `dst_rs` in each of the `cols` rows of `dst`: `src[rows × cols]` transposed
+/// into the padded operand rows [`matmul`] reads (a weight gradient's `gᵀ`). Blocks of 16 × 16
+/// so that both sides are read and written in runs of cache lines.
+pub(crate) fn to_bf16_transposed(
+    dst: &mut [u16],
+    dst_rs: usize,
+    src: &[f32],
+    rows: usize,
+    cols: usize,
+) -> Result<(), String> {
+    if dst_rs < rows || src.len() < rows * cols || dst.len() < cols * dst_rs {
+        return Err(format!(
+            "bf16 transpose: {} values for {cols} rows of {dst_rs} from {} for {rows} × {cols}",
+            dst.len(),
+            src.len()
+        ));
+    }
+    const T: usize = 16;
+    let band = |(jb, out): (usize, &mut [u16])| {
+        let j0 = jb * T;
+        let nj = T.min(cols - j0);
+        for r0 in (0..rows).step_by(T) {
+            let nr = T.min(rows - r0);
+            for j in 0..nj {
+                let d = &mut out[j * dst_rs + r0..][..nr];
+                for (i, d) in d.iter_mut().enumerate() {
+                    *d = bf16(src[(r0 + i) * cols + j0 + j]);
+                }
+            }
+        }
+        for j in 0..nj {
+            out[j * dst_rs + rows..(j + 1) * dst_rs].fill(0);
+        }
+    };
+    let dst = &mut dst[..cols * dst_rs];
+    if rayon::current_num_threads() < 2 {
+        dst.chunks_mut(T * dst_rs).enumerate().for_each(band);
+    } else {
+        dst.par_chunks_mut(T * dst_rs).enumerate().for_each(band);
+    }
+    Ok(())
 }
 
 /// How long an `a` operand of `rows` rows `a_rs` apart must be for [`matmul`]: the last

@@ -381,8 +381,16 @@ fn matmul_train(
     matmul(dst, dst_rs, acc, a, b, (m, n, k), scale, par)
 }
 
+/// Threads a kernel may use: candle's count (`RAYON_NUM_THREADS`), but no more than the
+/// rayon pool it runs in has (a caller's one-thread pool keeps everything on its thread).
+pub(crate) fn threads() -> usize {
+    candle_core::utils::get_num_threads()
+        .min(rayon::current_num_threads())
+        .max(1)
+}
+
 fn parallelism() -> Parallelism {
-    match candle_core::utils::get_num_threads() {
+    match threads() {
         0 | 1 => Parallelism::None,
         t => Parallelism::Rayon(t),
     }
@@ -428,7 +436,7 @@ fn linear(
         if p.k() != inp {
             return Err(extent_error("bf16 weight"));
         }
-        let threads = candle_core::utils::get_num_threads();
+        let threads = threads();
         // The bias enters as each output is stored.
         let start = bias.map_or(crate::amx::Start::Overwrite, crate::amx::Start::Bias);
         return crate::amx::linear(dst, x, p, start, threads).map_err(candle_core::Error::Msg);
@@ -441,7 +449,7 @@ fn linear(
             return Err(extent_error("panel weight"));
         }
         if rows <= crate::panels::MAX_ROWS {
-            let threads = candle_core::utils::get_num_threads();
+            let threads = threads();
             return crate::panels::linear(dst, x, p, bias.is_some(), threads)
                 .map_err(candle_core::Error::Msg);
         }
@@ -505,8 +513,7 @@ fn attention(
     // On one thread the heads run on the caller's: a segmenter per camera view runs each on
     // its own thread, and handing the heads to rayon's single worker would queue both views'
     // heads behind each other.
-    let per: Vec<candle_core::Result<Scratch<f32>>> = if candle_core::utils::get_num_threads() <= 1
-    {
+    let per: Vec<candle_core::Result<Scratch<f32>>> = if threads() <= 1 {
         (0..b * heads).map(head).collect()
     } else {
         (0..b * heads).into_par_iter().map(head).collect()
@@ -755,7 +762,7 @@ pub(crate) fn conv3x3(
             let mut acc = vec![0f32; m * out];
             fill_rows(&mut acc, bias);
             let segs = [0, pw * cin, 2 * pw * cin];
-            let threads = candle_core::utils::get_num_threads();
+            let threads = threads();
             crate::panels::rows_product(&mut acc, &padded, (m, cin), &segs, &p, true, threads)
                 .map_err(candle_core::Error::Msg)?;
             unpad_out(dst, &acc, (b, h, w), relu);
@@ -915,7 +922,7 @@ pub(crate) fn conv3x3_bf16(
     zero_padding(&mut padded, cin, (b, ph, pw));
     pad_parts(&mut padded, parts, (b, h, wd), crate::amx::to_bf16);
     let mut acc = Scratch::<f32>::stale(m * out);
-    let threads = candle_core::utils::get_num_threads();
+    let threads = threads();
     // The three kernel rows are the same padded copy `pw` positions apart, summed in one pass
     // with the bias.
     let terms = [(0, &w[0]), (pw * cin, &w[1]), (2 * pw * cin, &w[2])];
@@ -1276,7 +1283,7 @@ impl CustomOp3 for LinearTrain {
         }
         let rows = x.len() / inp;
         let mut y = zeros(rows * out);
-        linear_train_forward(&mut y, x, w, b, (rows, inp, out))?;
+        linear_train_forward(&mut y, x, w, b, (rows, inp, out), false)?;
         let mut dims = l1.dims().to_vec();
         if let Some(d) = dims.last_mut() {
             *d = out;
@@ -1301,7 +1308,7 @@ impl CustomOp3 for LinearTrain {
             let mut dx = zeros(if need_x { rows * inp } else { 0 });
             let (mut dw, mut db) = (vec![0f32; out * inp], vec![0f32; out]);
             let dxs = need_x.then_some(dx.as_mut_slice());
-            linear_train_backward(dxs, &mut dw, &mut db, x, w, g, (rows, inp, out))?;
+            linear_train_backward(dxs, &mut dw, &mut db, x, w, g, (rows, inp, out), false)?;
             Ok((dx, dw, db))
         })?;
         let dx = if need_x { Some(like(dx, x)?) } else { None };
@@ -1310,13 +1317,25 @@ impl CustomOp3 for LinearTrain {
 }
 
 /// `y[rows × out] = x · wᵀ + b` (`w` in PyTorch's `[out × in]`), the bias written first.
+/// With `bf16` the product runs in bf16 with f32 sums ([`Products::Bf16`]).
 fn linear_train_forward(
     y: &mut [f32],
     x: &[f32],
     w: &[f32],
     b: &[f32],
     (rows, inp, out): (usize, usize, usize),
+    bf16: bool,
 ) -> candle_core::Result<()> {
+    if bf16 {
+        use crate::amx::{linear, PackedBf16, Start};
+        let buf = Scratch::<u16>::stale(PackedBf16::packed_len(inp, out)).into_vec();
+        let p = PackedBf16::pack_into(w, inp, out, 1, inp, buf)
+            .ok_or_else(|| extent_error("linear weight"))?;
+        let threads = threads();
+        linear(y, x, &p, Start::Bias(b), threads).map_err(candle_core::Error::Msg)?;
+        recycle(p);
+        return Ok(());
+    }
     fill_rows(y, b);
     matmul_train(
         y,
@@ -1330,8 +1349,51 @@ fn linear_train_forward(
     )
 }
 
+/// `dx[rows × inp] = g · w` in bf16 with f32 sums, on `threads`.
+fn input_grad_bf16(
+    dx: &mut [f32],
+    w: &[f32],
+    g: &[f32],
+    (inp, out): (usize, usize),
+    threads: usize,
+) -> candle_core::Result<()> {
+    use crate::amx::{linear, PackedBf16, Start};
+    // w[i < out][j < inp] at w[i · inp + j].
+    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(out, inp)).into_vec();
+    let p = PackedBf16::pack_into(w, out, inp, inp, 1, buf)
+        .ok_or_else(|| extent_error("linear weight"))?;
+    linear(dx, g, &p, Start::Overwrite, threads).map_err(candle_core::Error::Msg)?;
+    recycle(p);
+    Ok(())
+}
+
+/// `dw[out × inp] = gᵀ · x` in bf16 with f32 sums, on `threads`: `x` packed as the second
+/// operand, `g` transposed into the first.
+fn weight_grad_bf16(
+    dw: &mut [f32],
+    x: &[f32],
+    g: &[f32],
+    (rows, inp, out): (usize, usize, usize),
+    threads: usize,
+) -> candle_core::Result<()> {
+    use crate::amx::{matmul, operand_len, to_bf16_transposed, PackedBf16};
+    let msg = candle_core::Error::Msg;
+    // x[r < rows][j < inp] at x[r · inp + j].
+    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(rows, inp)).into_vec();
+    let p = PackedBf16::pack_into(x, rows, inp, inp, 1, buf)
+        .ok_or_else(|| extent_error("linear input"))?;
+    let kp = p.kp();
+    // Rows past `out` feed only dropped outputs; each row's padding past `rows` is zeroed.
+    let mut a = Scratch::<u16>::stale(operand_len(out, kp, &p));
+    to_bf16_transposed(&mut a, kp, g, rows, out).map_err(msg)?;
+    matmul(dw, &a, kp, &p, false, threads).map_err(msg)?;
+    recycle(p);
+    Ok(())
+}
+
 /// The backward of [`linear_train_forward`] for the output gradient `g[rows × out]`:
-/// `dx = g · w` (if asked), `dw = gᵀ · x` (written), `db += Σ_rows g`.
+/// `dx = g · w` (if asked), `dw = gᵀ · x` (written), `db += Σ_rows g`; with `bf16` both
+/// products in bf16 with f32 sums.
 ///
 /// With several threads the two products run side by side, each on one thread: they have the
 /// same multiply-adds, and neither then splits its rows or columns, which at a 112² batch's
@@ -1346,8 +1408,16 @@ fn linear_train_backward(
     w: &[f32],
     g: &[f32],
     (rows, inp, out): (usize, usize, usize),
+    bf16: bool,
 ) -> candle_core::Result<()> {
+    let threads_of = |par| match par {
+        Parallelism::Rayon(t) => t.max(1),
+        _ => 1,
+    };
     let input_grad = |dx: &mut [f32], par| {
+        if bf16 {
+            return input_grad_bf16(dx, w, g, (inp, out), threads_of(par));
+        }
         matmul_train(
             dx,
             inp,
@@ -1359,8 +1429,11 @@ fn linear_train_backward(
             par,
         )
     };
-    // gᵀ · x reads g transposed: always `gemm` (see `matmul_train`).
+    // gᵀ · x reads g transposed: always `gemm` in f32 (see `matmul_train`).
     let weight_grad = |dw: &mut [f32], par| {
+        if bf16 {
+            return weight_grad_bf16(dw, x, g, (rows, inp, out), threads_of(par));
+        }
         matmul(
             dw,
             inp,
@@ -1814,15 +1887,19 @@ pub(crate) struct BlockTrain {
     heads: usize,
     hidden: usize,
     eps: f32,
+    /// The four products and their gradients' in bf16 with f32 sums ([`crate::amx`]).
+    bf16: bool,
     saved: std::sync::Mutex<Option<BlockSaved>>,
 }
 
 impl BlockTrain {
-    pub(crate) fn new(heads: usize, hidden: usize, eps: f32) -> Self {
+    /// `bf16` takes effect only where [`crate::amx::available`].
+    pub(crate) fn new(heads: usize, hidden: usize, eps: f32, bf16: bool) -> Self {
         Self {
             heads,
             hidden,
             eps,
+            bf16: bf16 && crate::amx::available(),
             saved: std::sync::Mutex::new(None),
         }
     }
@@ -1898,20 +1975,20 @@ impl candle_core::CustomOp2 for BlockTrain {
         let mut n1 = zeros(rows * c);
         layer_norm_rows_par(&mut n1, x, n1w, n1b, self.eps);
         let mut qkv = zeros(rows * 3 * c);
-        linear_train_forward(&mut qkv, &n1, qkvw, qkvb, (rows, c, 3 * c))?;
+        linear_train_forward(&mut qkv, &n1, qkvw, qkvb, (rows, c, 3 * c), self.bf16)?;
         let (att, probs) = attention_train_forward(&qkv, (b, n, c), self.heads)?;
         let mut a = zeros(rows * c);
-        linear_train_forward(&mut a, &att, projw, projb, (rows, c, c))?;
+        linear_train_forward(&mut a, &att, projw, projb, (rows, c, c), self.bf16)?;
         let mut x1 = zeros(rows * c);
         scaled_residual_rows_par(&mut x1, x, &a, ls1);
         let mut n2 = zeros(rows * c);
         layer_norm_rows_par(&mut n2, &x1, n2w, n2b, self.eps);
         let mut u = zeros(rows * hid);
-        linear_train_forward(&mut u, &n2, fc1w, fc1b, (rows, c, hid))?;
+        linear_train_forward(&mut u, &n2, fc1w, fc1b, (rows, c, hid), self.bf16)?;
         let mut h = zeros(rows * hid);
         gelu_into_par(&mut h, &u);
         let mut mlp = zeros(rows * c);
-        linear_train_forward(&mut mlp, &h, fc2w, fc2b, (rows, hid, c))?;
+        linear_train_forward(&mut mlp, &h, fc2w, fc2b, (rows, hid, c), self.bf16)?;
         let mut y = zeros(rows * c);
         scaled_residual_rows_par(&mut y, &x1, &mlp, ls2);
         let saved = BlockSaved {
@@ -1971,6 +2048,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 fc2w,
                 &dmlp,
                 (rows, hid, c),
+                self.bf16,
             )?;
             let mut du = zeros(rows * hid);
             gelu_backward_par(&mut du, &sv.u, &dh);
@@ -1983,6 +2061,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 fc1w,
                 &du,
                 (rows, c, hid),
+                self.bf16,
             )?;
             // x1 feeds norm2 and the residual: its gradient is the sum of both.
             let mut dx1 = zeros(rows * c);
@@ -2000,6 +2079,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 projw,
                 &da,
                 (rows, c, c),
+                self.bf16,
             )?;
             let dqkv = attention_backward(&sv.qkv, &datt, (b, n, c), heads, Some(&sv.probs))?;
             let mut dn1 = zeros(rows * c);
@@ -2011,6 +2091,7 @@ impl candle_core::CustomOp2 for BlockTrain {
                 qkvw,
                 &dqkv,
                 (rows, c, 3 * c),
+                self.bf16,
             )?;
             // x feeds norm1 and the residual; norm1's weight and bias need the pass either way.
             let mut dxn = zeros(rows * c);

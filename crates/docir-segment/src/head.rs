@@ -140,7 +140,7 @@ fn upsample_nhwc_direct(
         }
     };
     // On one thread on the caller's (a segmenter per view runs on its own thread).
-    if candle_core::utils::get_num_threads() <= 1 {
+    if crate::fused::threads() <= 1 {
         out.chunks_mut(big_w * c).enumerate().for_each(row);
     } else {
         out.par_chunks_mut(big_w * c).enumerate().for_each(row);

@@ -14,6 +14,7 @@ mod metrics;
 mod model;
 mod panels;
 mod scratch;
+mod shards;
 #[cfg(feature = "sim")]
 pub mod sim_export;
 mod train;
@@ -34,6 +35,7 @@ pub use dataset::{
 pub use error::{Result, SegmentError};
 pub use metrics::{Confusion, EvalReport};
 pub use model::{Segmentation, Segmenter, CONFIG_FILE, WEIGHTS_FILE};
+pub use shards::Shards;
 pub use train::{
     evaluate, finetune, trainable_names, Augment, TrainConfig, TrainOutcome, Trainable,
 };

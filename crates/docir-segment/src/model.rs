@@ -156,6 +156,13 @@ impl Segmenter {
         on && Vit::bf16_available()
     }
 
+    /// Runs the backbone's trained blocks' products in bf16 with f32 sums where the CPU can
+    /// ([`Vit::set_bf16_training`]); returns whether they will.
+    pub fn set_bf16_training(&mut self, on: bool) -> bool {
+        self.vit.set_bf16_training(on);
+        on && Vit::bf16_available()
+    }
+
     /// The configuration.
     pub fn config(&self) -> &SegmenterConfig {
         &self.cfg

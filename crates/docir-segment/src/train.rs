@@ -22,6 +22,7 @@ use crate::error::{Result, SegmentError};
 use crate::interp;
 use crate::metrics::{Confusion, EvalReport};
 use crate::model::Segmenter;
+use crate::shards::Shards;
 use crate::vit::TensorMap;
 
 /// Which parameters are trained.
@@ -95,6 +96,15 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Show a progress bar on stderr.
     pub progress: bool,
+    /// Shards of each batch, each forward and backward on its own thread ([`crate::Shards`]);
+    /// 0 (the default) is one per thread. The gradient is the batch's either way, but its
+    /// float rounding depends on the shard count: fix it for the same bits on other machines.
+    #[serde(default)]
+    pub shards: usize,
+    /// Run the trained blocks' products in bf16 with f32 sums where the CPU can (mixed
+    /// precision, [`crate::Vit::set_bf16_training`]).
+    #[serde(default)]
+    pub bf16_training: bool,
 }
 
 impl Default for TrainConfig {
@@ -112,6 +122,8 @@ impl Default for TrainConfig {
             eval_every: 1,
             seed: 0,
             progress: true,
+            shards: 0,
+            bf16_training: false,
         }
     }
 }
@@ -325,15 +337,22 @@ fn class_weights(ds: &Dataset, frames: &[usize], on: bool) -> Vec<f32> {
     w.iter().map(|v| v / mean.max(1e-12)).collect()
 }
 
-fn weighted_ce(logits: &Tensor, targets: &Tensor, class_w: &Tensor) -> Result<Tensor> {
+/// A shard's part of the class-weighted cross entropy: `-Σ w · log p` over its pixels divided
+/// by `den`, the whole batch's weight `Σ w` (+ 1e-12), so that the parts add up to the batch's
+/// weighted mean.
+fn weighted_ce_part(
+    logits: &Tensor,
+    targets: &Tensor,
+    class_w: &Tensor,
+    den: &Tensor,
+) -> Result<Tensor> {
     let k = logits.dim(D::Minus1)?;
     let flat = logits.reshape(((), k))?;
     let logp = candle_nn::ops::log_softmax(&flat, 1)?;
     let picked = logp.gather(&targets.unsqueeze(1)?, 1)?.squeeze(1)?;
     let w = class_w.index_select(targets, 0)?;
     let num = (picked * &w)?.sum_all()?;
-    let den = (w.sum_all()? + 1e-12)?;
-    Ok(num.div(&den)?.neg()?)
+    Ok(num.div(den)?.neg()?)
 }
 
 fn lr_at(step: usize, total: usize, cfg: &TrainConfig) -> f64 {
@@ -434,8 +453,14 @@ pub fn finetune(
             params.insert(name.clone(), t.detach());
         }
     }
-    let seg = Segmenter::from_params(scfg.clone(), params, &dev)?;
+    let mut seg = Segmenter::from_params(scfg.clone(), params, &dev)?;
+    seg.set_bf16_training(cfg.bf16_training);
+    let seg = seg;
     let vit = seg.backbone();
+    let shards = Shards::new(match cfg.shards {
+        0 => crate::fused::threads(),
+        n => n,
+    })?;
     let p = scfg.backbone.patch_size;
     let (rows, cols) = (h / p, w / p);
     let layers = scfg.feature_layers.clone();
@@ -556,13 +581,20 @@ pub fn finetune(
                 targets.extend(ids.iter().map(|&v| u32::from(v)));
                 flips.push(flip);
             }
-            let x = Tensor::cat(&imgs, 0)?;
             let targets = Tensor::from_vec(targets, chunk.len() * w * h, &dev)?;
-            let logits = if cached {
+            // The loss's denominator is the whole batch's weight, so that the shards' parts
+            // add up to the batch's loss and their gradients to its gradient.
+            let den = (class_w.index_select(&targets, 0)?.sum_all()? + 1e-12)?;
+            let ranges = shards.ranges(chunk.len());
+            let shard_logits = |r: &core::ops::Range<usize>| -> Result<Tensor> {
+                let x = Tensor::cat(&imgs[r.clone()], 0)?;
+                if !cached {
+                    return seg.logits(&x);
+                }
                 let pick = |k: usize, flip: bool| cache[k][usize::from(flip)].as_ref();
-                let entries: Vec<&Cached> = chunk
+                let entries: Vec<&Cached> = chunk[r.clone()]
                     .iter()
-                    .zip(&flips)
+                    .zip(&flips[r.clone()])
                     .map(|(&k, &fl)| {
                         pick(k, fl).ok_or_else(|| {
                             SegmentError::InvalidConfig("feature cache entry missing".into())
@@ -609,17 +641,22 @@ pub fn finetune(
                         })
                     })
                     .collect::<Result<Vec<_>>>()?;
-                seg.decode(&ordered, &x)?
-            } else {
-                seg.logits(&x)?
+                seg.decode(&ordered, &x)
             };
-            let loss = weighted_ce(&logits, &targets, &class_w)?;
+            let (loss, mut grads) = shards.backward(&vars, |i| {
+                let r = &ranges[i];
+                if r.is_empty() {
+                    return Ok(None);
+                }
+                let logits = shard_logits(r)?;
+                let t = targets.narrow(0, r.start * w * h, r.len() * w * h)?;
+                Ok(Some(weighted_ce_part(&logits, &t, &class_w, &den)?))
+            })?;
             let lr = lr_at(step, total, cfg);
             opt.set_learning_rate(lr);
-            let mut grads = loss.backward()?;
             let gn = clip_grads(&mut grads, &vars, cfg.grad_clip)?;
             opt.step(&grads)?;
-            let l = f64::from(loss.to_scalar::<f32>()?);
+            let l = f64::from(loss);
             loss_sum += l;
             gn_sum += gn;
             n_batches += 1;
@@ -829,6 +866,58 @@ mod tests {
                 .unwrap()
                 != last;
             assert_eq!(moved, t != Trainable::Head, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn sharded_steps_are_the_same_on_one_thread_and_two() {
+        // Two shards per batch: run side by side (a pool of two threads) or in turn (one
+        // thread), the trained weights come out the same bits; one shard differs from two only
+        // in rounding, and in bf16 (where the CPU has it) by bf16's precision.
+        let d = tmp_dir("train-shards");
+        let ds = synthetic(&d.join("data"), 12, 16, 5);
+        let (tr, va) = ds.split(0.25, 0);
+        let name = "blocks.1.mlp.fc1.weight";
+        let run = |threads: usize, shards: usize, bf16: bool, out: &str| {
+            let cfg = TrainConfig {
+                shards,
+                bf16_training: bf16,
+                ..quick(Trainable::LastBlocks(1), 2)
+            };
+            let seg = Segmenter::random(tiny_config(), 4, &Device::Cpu).unwrap();
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| finetune(seg, (&ds, &tr), (&ds, &va), &cfg, &d.join(out)))
+                .unwrap()
+                .0
+                .params()[name]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let two = run(2, 2, false, "two");
+        let one = run(1, 2, false, "one");
+        assert_eq!(
+            two.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            one.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        let close = |a: &[f32], b: &[f32], tol: f32| {
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            assert!(err <= tol * scale, "difference {err} of {scale}");
+            err
+        };
+        let whole = run(2, 1, false, "whole");
+        close(&two, &whole, 1e-3);
+        if crate::Vit::bf16_available() {
+            let mixed = run(2, 2, true, "bf16");
+            assert!(
+                close(&two, &mixed, 5e-2) > 0.0,
+                "bf16 training changed nothing"
+            );
         }
     }
 

@@ -193,13 +193,13 @@ impl Block {
         self.proj.forward_with(&y, fused)
     }
 
-    fn forward(&self, x: &Tensor, fused: bool, bf16: bool, block_op: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, fused: bool, prec: Precision, block_op: bool) -> Result<Tensor> {
         if fused {
-            if let Some(y) = self.forward_fused(x, bf16)? {
+            if let Some(y) = self.forward_fused(x, prec.bf16)? {
                 return Ok(y);
             }
             if block_op {
-                if let Some(y) = self.forward_train_op(x)? {
+                if let Some(y) = self.forward_train_op(x, prec.bf16_training)? {
                     return Ok(y);
                 }
             }
@@ -241,8 +241,9 @@ impl Block {
 
     /// The block as one differentiable node ([`fused::BlockTrain`]) when a gradient is needed
     /// and the input and every parameter are f32 on the CPU (all biases present, one layer
-    /// norm epsilon); `None` otherwise.
-    fn forward_train_op(&self, x: &Tensor) -> Result<Option<Tensor>> {
+    /// norm epsilon); `None` otherwise. With `bf16` its four products and their gradients run
+    /// in bf16 with f32 sums where the CPU can.
+    fn forward_train_op(&self, x: &Tensor, bf16: bool) -> Result<Option<Tensor>> {
         let Some(params) = self.params() else {
             return Ok(None);
         };
@@ -263,7 +264,7 @@ impl Block {
                 .collect::<candle_core::Result<Vec<_>>>()?,
             0,
         )?;
-        let op = fused::BlockTrain::new(self.heads, hidden, self.norm1.eps);
+        let op = fused::BlockTrain::new(self.heads, hidden, self.norm1.eps, bf16);
         Ok(Some(x.contiguous()?.apply_op2(&flat, op)?))
     }
 
@@ -413,8 +414,18 @@ pub struct Vit {
     norm: Norm,
     pos_cache: Mutex<Vec<((usize, usize), Tensor)>>,
     fused: bool,
-    bf16: bool,
+    prec: Precision,
     block_op: bool,
+}
+
+/// Where the blocks' products may run in bf16 (see [`Vit::set_bf16_products`] and
+/// [`Vit::set_bf16_training`]).
+#[derive(Clone, Copy, Debug, Default)]
+struct Precision {
+    /// Inference (no gradient).
+    bf16: bool,
+    /// Trained blocks, forward and backward.
+    bf16_training: bool,
 }
 
 impl Vit {
@@ -446,7 +457,7 @@ impl Vit {
             norm,
             pos_cache: Mutex::new(Vec::new()),
             fused: true,
-            bf16: false,
+            prec: Precision::default(),
             block_op: true,
         })
     }
@@ -492,7 +503,18 @@ impl Vit {
     /// stay f32; a segmenter's ids are rarely affected (`bench_vit --bf16` measures the
     /// agreement). Without either ([`Vit::bf16_available`]) this changes nothing.
     pub fn set_bf16_products(&mut self, on: bool) {
-        self.bf16 = on;
+        self.prec.bf16 = on;
+    }
+
+    /// Whether trained blocks (whose parameters need a gradient) run their four products,
+    /// forward and backward, in bf16 with f32 sums where the CPU can ([`Vit::bf16_available`]):
+    /// mixed-precision fine-tuning, as PyTorch's `torch.autocast("cpu", torch.bfloat16)` runs
+    /// its linear layers. The parameters, their gradients, the layer norms, softmax and GELU
+    /// stay f32; the products' inputs are rounded to bf16 (8 bits of mantissa), so gradients
+    /// differ from f32's by about 1e-2 relative. Off by default (the reference tests and the
+    /// checkpoints' bit-for-bit determinism are f32); the attention's per-head products stay f32.
+    pub fn set_bf16_training(&mut self, on: bool) {
+        self.prec.bf16_training = on;
     }
 
     /// Whether this CPU and OS run the bf16 products (AMX tiles or AVX-512 BF16).
@@ -602,7 +624,7 @@ impl Vit {
         let mut x = tokens.clone();
         let mut taken = Vec::new();
         for i in from..to.min(self.blocks.len()) {
-            x = self.blocks[i].forward(&x, self.fused, self.bf16, self.block_op)?;
+            x = self.blocks[i].forward(&x, self.fused, self.prec, self.block_op)?;
             if take.contains(&i) {
                 taken.push((i, x.clone()));
             }
@@ -1044,6 +1066,79 @@ mod fused_tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn bf16_training_stays_within_bf16_precision_of_f32() {
+        if !Vit::bf16_available() {
+            eprintln!("no bf16 kernel here: bf16 training is not exercised");
+            return;
+        }
+        // The last two blocks and the final norm trained, as above; odd token counts (65 per
+        // image, two images: 130 rows) so that the tiles' partial blocks are exercised.
+        let cfg = VitConfig::deploy_small();
+        let mut map = randomised_params(&cfg);
+        let trained = [
+            format!("blocks.{}.", cfg.depth - 2),
+            format!("blocks.{}.", cfg.depth - 1),
+        ];
+        let mut vars = Vec::new();
+        for (name, t) in map.iter_mut() {
+            if trained.iter().any(|p| name.starts_with(p)) || name.starts_with("norm.") {
+                let v = candle_core::Var::from_tensor(t).unwrap();
+                *t = v.as_tensor().clone();
+                vars.push((name.clone(), v));
+            }
+        }
+        let p = cfg.patch_size;
+        let img = randn(&[2, 3, 8 * p, 8 * p], 1.0, 41);
+        let run = |bf16: bool| {
+            let mut vit = Vit::new(&cfg, &map).unwrap();
+            vit.set_bf16_training(bf16);
+            let f = vit.features(&img, &[cfg.depth - 1]).unwrap();
+            let probe = randn(f[0].dims(), 1.0, 42);
+            let g = (&f[0] * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (f[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), g)
+        };
+        let ((f32_out, f32_g), (bf_out, bf_g)) = (run(false), run(true));
+        let rel = |a: &[f32], b: &[f32]| {
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+            err / scale.max(1e-30)
+        };
+        let e = rel(&f32_out, &bf_out);
+        assert!(
+            e > 0.0 && e < 1e-2,
+            "block outputs: relative difference {e}"
+        );
+        let mut worst = 0f32;
+        for (name, v) in &vars {
+            let a: Vec<f32> = f32_g
+                .get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let b: Vec<f32> = bf_g
+                .get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let e = rel(&a, &b);
+            assert!(e < 2e-2, "{name}: gradient's relative difference {e}");
+            worst = worst.max(e);
+        }
+        eprintln!("bf16 training: outputs {e:.2e}, worst gradient {worst:.2e}");
+        // Rounded, not left out: the products did run in bf16.
+        assert!(worst > 1e-4, "bf16 gradients equal f32's: bf16 did not run");
     }
 
     #[test]
