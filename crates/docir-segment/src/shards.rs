@@ -201,15 +201,16 @@ mod tests {
             let y = xs.matmul(w.as_tensor())?;
             Ok(Some((y.sqr()?.sum_all()? / 7.0)?))
         };
+        let grad_of = |g: &GradStore| -> Vec<f32> {
+            g.get(w.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
         let whole = part(0..7).unwrap().unwrap();
-        let gw = whole.backward().unwrap();
-        let want: Vec<f32> = gw
-            .get(w.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let want = grad_of(&whole.backward().unwrap());
         let run = |threads: usize| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -221,14 +222,7 @@ mod tests {
                     let (l, g) = s
                         .backward(core::slice::from_ref(&w), |i| part(ranges[i].clone()))
                         .unwrap();
-                    let g: Vec<f32> = g
-                        .get(w.as_tensor())
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1()
-                        .unwrap();
-                    (l, g)
+                    (l, grad_of(&g))
                 })
         };
         let (l1, g1) = run(1);

@@ -1002,13 +1002,9 @@ mod fused_tests {
         }
     }
 
-    #[test]
-    fn a_trained_block_as_one_op_is_the_ops_of_its_layers() {
-        // The last two blocks and the final norm trained: the first of them takes a frozen
-        // input (no input gradient), the second a trained one. Same values and gradients,
-        // bit for bit, through one node per block and through a node per layer.
-        let cfg = VitConfig::deploy_small();
-        let mut map = randomised_params(&cfg);
+    /// Random parameters of `cfg` with the last two blocks and the final norm as variables.
+    fn last_two_blocks_trained(cfg: &VitConfig) -> (TensorMap, Vec<(String, candle_core::Var)>) {
+        let mut map = randomised_params(cfg);
         let trained = [
             format!("blocks.{}.", cfg.depth - 2),
             format!("blocks.{}.", cfg.depth - 1),
@@ -1021,6 +1017,16 @@ mod fused_tests {
                 vars.push((name.clone(), v));
             }
         }
+        (map, vars)
+    }
+
+    #[test]
+    fn a_trained_block_as_one_op_is_the_ops_of_its_layers() {
+        // The last two blocks and the final norm trained: the first of them takes a frozen
+        // input (no input gradient), the second a trained one. Same values and gradients,
+        // bit for bit, through one node per block and through a node per layer.
+        let cfg = VitConfig::deploy_small();
+        let (map, vars) = last_two_blocks_trained(&cfg);
         let img = randn(&[2, 3, 32, 32], 1.0, 31);
         let bits = |t: &Tensor| -> Vec<u32> {
             let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
@@ -1077,19 +1083,7 @@ mod fused_tests {
         // The last two blocks and the final norm trained, as above; odd token counts (65 per
         // image, two images: 130 rows) so that the tiles' partial blocks are exercised.
         let cfg = VitConfig::deploy_small();
-        let mut map = randomised_params(&cfg);
-        let trained = [
-            format!("blocks.{}.", cfg.depth - 2),
-            format!("blocks.{}.", cfg.depth - 1),
-        ];
-        let mut vars = Vec::new();
-        for (name, t) in map.iter_mut() {
-            if trained.iter().any(|p| name.starts_with(p)) || name.starts_with("norm.") {
-                let v = candle_core::Var::from_tensor(t).unwrap();
-                *t = v.as_tensor().clone();
-                vars.push((name.clone(), v));
-            }
-        }
+        let (map, vars) = last_two_blocks_trained(&cfg);
         let p = cfg.patch_size;
         let img = randn(&[2, 3, 8 * p, 8 * p], 1.0, 41);
         let run = |bf16: bool| {
