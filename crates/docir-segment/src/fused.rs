@@ -1942,6 +1942,44 @@ fn split_params_mut<'a>(flat: &'a mut [f32], lens: &[usize; 14]) -> [&'a mut [f3
     })
 }
 
+/// The gradients of a block's `qkv(norm1(x))` for the qkv output's gradient `dqkv` when `x`
+/// needs none: `[dW, db, dγ, dβ]` of qkv's weight `W [3c × c]` and bias and norm1's weight
+/// `γ` and bias `β` (`params`: `W`, `γ`, `β`). With `x̂` the normalised input (`n1 = x̂ γ + β`)
+/// and `s = Σ_rows dqkv` (qkv's bias gradient), `M = dqkvᵀ · x̂` gives
+/// `dW[k][j] = γ_j M[k][j] + s_k β_j`, `dγ_j = Σ_k W[k][j] M[k][j]`, `dβ_j = Σ_k W[k][j] s_k`:
+/// two products (`dW` and `M`) where the chain rule through norm1 takes three (`dW`,
+/// `dn1 = dqkv · W`, and norm1's backward over `dn1`).
+fn qkv_backward_without_input(
+    [dw, db, dgamma, dbeta]: [&mut [f32]; 4],
+    x: &[f32],
+    [w, gamma, beta]: [&[f32]; 3],
+    dqkv: &[f32],
+    (rows, c, eps): (usize, usize, f32),
+    bf16: bool,
+) -> candle_core::Result<()> {
+    let mut xhat = zeros(rows * c);
+    let (ones, none) = (vec![1f32; c], vec![0f32; c]);
+    layer_norm_rows_par(&mut xhat, x, &ones, &none, eps);
+    // dw := M, db := s.
+    linear_train_backward(None, dw, db, &xhat, w, dqkv, (rows, c, 3 * c), bf16)?;
+    if w.len() != dw.len() || gamma.len() != c || beta.len() != c || db.len() * c != dw.len() {
+        return Err(extent_error("qkv backward"));
+    }
+    for ((wk, mk), &sk) in w.chunks_exact(c).zip(dw.chunks_exact_mut(c)).zip(db.iter()) {
+        for (((m, &wv), (dg, db)), (&g, &bt)) in mk
+            .iter_mut()
+            .zip(wk)
+            .zip(dgamma.iter_mut().zip(dbeta.iter_mut()))
+            .zip(gamma.iter().zip(beta))
+        {
+            *dg += wv * *m;
+            *db += wv * sk;
+            *m = g * *m + sk * bt;
+        }
+    }
+    Ok(())
+}
+
 /// `dst += src`, element-wise on every thread (the same values).
 fn add_into_par(dst: &mut [f32], src: &[f32]) {
     const CHUNK: usize = 1 << 14;
@@ -2030,7 +2068,7 @@ impl candle_core::CustomOp2 for BlockTrain {
         let (dx, dflat) = with_slices(&[x, flat, g], "block backward", |v| {
             let (x, flat, g) = (v[0], v[1], v[2]);
             let lens = block_param_lens(c, hid);
-            let [n1w, _, qkvw, _, projw, _, ls1, n2w, _, fc1w, _, fc2w, _, ls2] =
+            let [n1w, n1b, qkvw, _, projw, _, ls1, n2w, _, fc1w, _, fc2w, _, ls2] =
                 split_params(flat, &lens);
             let rows = b * n;
             let mut dflat = zeros(flat.len());
@@ -2082,6 +2120,20 @@ impl candle_core::CustomOp2 for BlockTrain {
                 self.bf16,
             )?;
             let dqkv = attention_backward(&sv.qkv, &datt, (b, n, c), heads, Some(&sv.probs))?;
+            if !need_x {
+                // A frozen input: norm1's weight and bias are all that need `dn1 = dqkv · W`,
+                // and they come from `M = dqkvᵀ · x̂` (x̂ the normalised input), which also
+                // gives qkv's weight gradient, so one product of three is left out.
+                qkv_backward_without_input(
+                    [dqkvw, dqkvb, dn1w, dn1b],
+                    x,
+                    [qkvw, n1w, n1b],
+                    &dqkv,
+                    (rows, c, eps),
+                    self.bf16,
+                )?;
+                return Ok((None, dflat));
+            }
             let mut dn1 = zeros(rows * c);
             linear_train_backward(
                 Some(&mut dn1),
@@ -2093,14 +2145,11 @@ impl candle_core::CustomOp2 for BlockTrain {
                 (rows, c, 3 * c),
                 self.bf16,
             )?;
-            // x feeds norm1 and the residual; norm1's weight and bias need the pass either way.
+            // x feeds norm1 and the residual.
             let mut dxn = zeros(rows * c);
             layer_norm_backward_par(&mut dxn, dn1w, dn1b, x, &dn1, n1w, eps);
-            let dx = need_x.then(|| {
-                add_into_par(&mut dxn, &dx1);
-                dxn
-            });
-            Ok((dx, dflat))
+            add_into_par(&mut dxn, &dx1);
+            Ok((Some(dxn), dflat))
         })?;
         drop(guard);
         let dx = match dx {

@@ -1024,7 +1024,9 @@ mod fused_tests {
     fn a_trained_block_as_one_op_is_the_ops_of_its_layers() {
         // The last two blocks and the final norm trained: the first of them takes a frozen
         // input (no input gradient), the second a trained one. Same values and gradients,
-        // bit for bit, through one node per block and through a node per layer.
+        // bit for bit, through one node per block and through a node per layer, except where
+        // the block op takes another route to the same gradient: the first block's qkv weight
+        // and norm1 (no `dn1` product for a frozen input), equal to float rounding.
         let cfg = VitConfig::deploy_small();
         let (map, vars) = last_two_blocks_trained(&cfg);
         let img = randn(&[2, 3, 32, 32], 1.0, 31);
@@ -1057,21 +1059,43 @@ mod fused_tests {
         };
         let (fa, ga) = on(2, true);
         assert!(vars.len() > 20);
-        for (what, (fb, gb)) in [
-            ("a node per layer", on(2, false)),
-            ("one thread", on(1, true)),
-            ("a node per layer on one thread", on(1, false)),
+        let first = cfg.depth - 2;
+        let rerouted = [
+            format!("blocks.{first}.norm1.weight"),
+            format!("blocks.{first}.norm1.bias"),
+            format!("blocks.{first}.attn.qkv.weight"),
+        ];
+        let mut checked = 0;
+        for (what, (fb, gb), per_layer) in [
+            ("a node per layer", on(2, false), true),
+            ("one thread", on(1, true), false),
+            ("a node per layer on one thread", on(1, false), true),
         ] {
             assert_eq!(fa, fb, "block outputs differ ({what})");
             for (name, v) in &vars {
-                let (a, b) = (ga.get(v.as_tensor()), gb.get(v.as_tensor()));
-                assert_eq!(
-                    bits(a.unwrap()),
-                    bits(b.unwrap()),
-                    "{name}: gradient differs ({what})"
+                let (a, b) = (
+                    ga.get(v.as_tensor()).unwrap(),
+                    gb.get(v.as_tensor()).unwrap(),
                 );
+                if per_layer && rerouted.contains(name) {
+                    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+                    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+                    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+                    let err = a
+                        .iter()
+                        .zip(&b)
+                        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+                    assert!(
+                        scale > 0.0 && err <= 1e-5 * scale,
+                        "{name}: gradient off by {err} of {scale} ({what})"
+                    );
+                    checked += 1;
+                    continue;
+                }
+                assert_eq!(bits(a), bits(b), "{name}: gradient differs ({what})");
             }
         }
+        assert_eq!(checked, 6);
     }
 
     #[test]
