@@ -1,5 +1,5 @@
-//! Linear layers in bf16 with f32 sums, for inference only: on Intel AMX tiles, or with
-//! AVX-512 BF16 dot products where there are no tiles.
+//! Linear layers in bf16 with f32 sums, for inference and, opt-in, mixed-precision training:
+//! on Intel AMX tiles, or with AVX-512 BF16 dot products where there are no tiles.
 //!
 //! Sapphire Rapids and later Xeons multiply 16×32 bf16 tiles by 32×16 bf16 tiles into 16×16
 //! f32 tiles (`tdpbf16ps`) at many times the AVX-512 f32 FMA rate. CPUs with AVX-512 BF16 and
@@ -18,7 +18,9 @@
 //!
 //! Rounding the inputs to bf16 (8 bits of mantissa) changes the outputs by about 1e-2
 //! relative: an opt-in for segmentation, whose argmax rarely moves (tests and `bench_vit`
-//! measure the agreement), not for training or the reference tests.
+//! measure the agreement), and for training only where asked ([`crate::Vit::set_bf16_training`]:
+//! the operands of both the forward's and the gradients' products are packed per call); never
+//! for the reference tests.
 //!
 //! The tile instructions are issued with `asm!` (stable Rust has no AMX intrinsics); the CPU is
 //! checked with CPUID and Linux is asked for the tile state (`arch_prctl`) once, so
