@@ -1078,17 +1078,8 @@ mod fused_tests {
                     gb.get(v.as_tensor()).unwrap(),
                 );
                 if per_layer && rerouted.contains(name) {
-                    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-                    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-                    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
-                    let err = a
-                        .iter()
-                        .zip(&b)
-                        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-                    assert!(
-                        scale > 0.0 && err <= 1e-5 * scale,
-                        "{name}: gradient off by {err} of {scale} ({what})"
-                    );
+                    let e = max_rel(a, b);
+                    assert!(e <= 1e-5, "{name}: gradient off by {e} relative ({what})");
                     checked += 1;
                     continue;
                 }
@@ -1121,36 +1112,18 @@ mod fused_tests {
                 .unwrap()
                 .backward()
                 .unwrap();
-            (f[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), g)
+            (f[0].clone(), g)
         };
         let ((f32_out, f32_g), (bf_out, bf_g)) = (run(false), run(true));
-        let rel = |a: &[f32], b: &[f32]| {
-            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
-            err / scale.max(1e-30)
-        };
-        let e = rel(&f32_out, &bf_out);
+        let e = max_rel(&bf_out, &f32_out);
         assert!(
             e > 0.0 && e < 1e-2,
             "block outputs: relative difference {e}"
         );
         let mut worst = 0f32;
         for (name, v) in &vars {
-            let a: Vec<f32> = f32_g
-                .get(v.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let b: Vec<f32> = bf_g
-                .get(v.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
-            let e = rel(&a, &b);
+            let (a, b) = (f32_g.get(v.as_tensor()), bf_g.get(v.as_tensor()));
+            let e = max_rel(b.unwrap(), a.unwrap());
             assert!(e < 2e-2, "{name}: gradient's relative difference {e}");
             worst = worst.max(e);
         }
