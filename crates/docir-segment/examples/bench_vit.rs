@@ -54,8 +54,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use docir_segment::{
-    weights, ClassKind, ClassList, Result, SegmentError, Segmenter, SegmenterConfig, Shards, Vit,
-    VitConfig,
+    flatten_block_params, weights, ClassKind, ClassList, Result, SegmentError, Segmenter,
+    SegmenterConfig, Shards, Vit, VitConfig,
 };
 
 struct Args {
@@ -375,15 +375,26 @@ fn backward(a: &Args) -> Result<()> {
                 .and_then(|i| i.parse::<usize>().ok())
                 .is_some_and(|i| i >= first)
     };
-    let mut vars = Vec::new();
+    // As `segment finetune`: each trained block's parameters are slices of one variable.
+    let mut flats = Vec::new();
+    for i in first..cfg.depth {
+        flats.push((i, flatten_block_params(&mut params, i)?));
+    }
+    let flat = |mut v: Vit| -> Result<Vit> {
+        for (i, f) in &flats {
+            v.set_flat_block_params(*i, f.as_tensor())?;
+        }
+        Ok(v)
+    };
+    let mut vars: Vec<candle_core::Var> = flats.iter().map(|(_, v)| v.clone()).collect();
     for (name, t) in params.iter_mut() {
-        if trained(name) {
+        if trained(name) && !name.starts_with("blocks.") {
             let v = candle_core::Var::from_tensor(t)?;
             *t = v.as_tensor().clone();
             vars.push(v);
         }
     }
-    let vit = Vit::new(&cfg, &params)?;
+    let vit = flat(Vit::new(&cfg, &params)?)?;
     let per_layer = a
         .reference
         .then(|| Vit::new(&cfg, &params).map(|v| v.with_block_training_op(false)))
@@ -395,7 +406,7 @@ fn backward(a: &Args) -> Result<()> {
     }
     let mixed = (a.bf16 && Vit::bf16_available())
         .then(|| {
-            Vit::new(&cfg, &params).map(|mut v| {
+            Vit::new(&cfg, &params).and_then(flat).map(|mut v| {
                 v.set_bf16_training(true);
                 v
             })

@@ -39,7 +39,7 @@ pub use shards::Shards;
 pub use train::{
     evaluate, finetune, trainable_names, Augment, TrainConfig, TrainOutcome, Trainable,
 };
-pub use vit::{TensorMap, Vit};
+pub use vit::{flatten_block_params, TensorMap, Vit};
 pub use viz::overlay;
 pub use weights::{load_backbone, read_backbone, BackboneFile, NamingScheme, TensorProblem};
 

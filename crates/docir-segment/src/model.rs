@@ -183,6 +183,14 @@ impl Segmenter {
         &self.vit
     }
 
+    /// [`Vit::set_flat_block_params`] on the backbone.
+    ///
+    /// # Errors
+    /// As [`Vit::set_flat_block_params`].
+    pub fn set_flat_block_params(&mut self, block: usize, flat: &Tensor) -> Result<()> {
+        self.vit.set_flat_block_params(block, flat)
+    }
+
     /// The device the parameters live on.
     pub fn device(&self) -> &Device {
         &self.device

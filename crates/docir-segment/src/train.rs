@@ -441,9 +441,30 @@ pub fn finetune(
     let dev = seg.device().clone();
     let mut vars = Vec::new();
     let mut params: TensorMap = HashMap::new();
+    // A trained block's parameters are slices of one variable (`Vit::set_flat_block_params`:
+    // the same gradients and updates, without a concatenation and a gradient node per
+    // parameter every step).
+    let mut flats = Vec::new();
+    for i in boundary..depth {
+        let names = crate::vit::block_param_names(i);
+        if !names.iter().all(|n| train_set.contains(n)) {
+            continue;
+        }
+        let mut block: TensorMap = names
+            .into_iter()
+            .filter_map(|n| seg.params().get(&n).map(|t| (n, t.clone())))
+            .collect();
+        let flat = crate::vit::flatten_block_params(&mut block, i)?;
+        params.extend(block);
+        flats.push((i, flat.as_tensor().clone()));
+        vars.push(flat);
+    }
     let mut names: Vec<&String> = seg.params().keys().collect();
     names.sort();
     for name in names {
+        if params.contains_key(name) {
+            continue;
+        }
         let t = &seg.params()[name];
         if train_set.contains(name) {
             let v = Var::from_tensor(t)?;
@@ -454,6 +475,9 @@ pub fn finetune(
         }
     }
     let mut seg = Segmenter::from_params(scfg.clone(), params, &dev)?;
+    for (i, flat) in &flats {
+        seg.set_flat_block_params(*i, flat)?;
+    }
     seg.set_bf16_training(cfg.bf16_training);
     let seg = seg;
     let vit = seg.backbone();

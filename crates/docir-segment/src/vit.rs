@@ -148,6 +148,61 @@ struct Block {
     /// The same four weights in f32 panels for the AVX2 kernel ([`crate::panels`]), made at
     /// the first fused forward on a CPU that takes it; `None` if they could not be made.
     weights_panels: OnceLock<Option<[crate::panels::PackedF32; 4]>>,
+    /// The 14 parameters as one 1-D tensor whose slices they are ([`Vit::set_flat_block_params`]):
+    /// the training op takes it as is, where otherwise it concatenates them every call.
+    flat: Option<Tensor>,
+}
+
+/// Block `i`'s 14 parameter names in the order of [`fused::block_param_lens`] (and of
+/// [`Vit::set_flat_block_params`]).
+pub(crate) fn block_param_names(i: usize) -> [String; 14] {
+    [
+        "norm1.weight",
+        "norm1.bias",
+        "attn.qkv.weight",
+        "attn.qkv.bias",
+        "attn.proj.weight",
+        "attn.proj.bias",
+        "ls1.gamma",
+        "norm2.weight",
+        "norm2.bias",
+        "mlp.fc1.weight",
+        "mlp.fc1.bias",
+        "mlp.fc2.weight",
+        "mlp.fc2.bias",
+        "ls2.gamma",
+    ]
+    .map(|n| format!("blocks.{i}.{n}"))
+}
+
+/// Replaces block `i`'s 14 parameters in `map` by contiguous slices of one new variable
+/// holding their values (in the order of [`Vit::set_flat_block_params`]) and returns it: train
+/// that variable, and give it to [`Vit::set_flat_block_params`] (or
+/// [`crate::Segmenter::set_flat_block_params`]) of a model built from `map`. `finetune` does
+/// this for every trained block.
+///
+/// # Errors
+/// [`SegmentError::InvalidConfig`] naming a missing parameter; tensor errors.
+pub fn flatten_block_params(map: &mut TensorMap, i: usize) -> Result<candle_core::Var> {
+    let names = block_param_names(i);
+    let parts = names
+        .iter()
+        .map(|n| {
+            map.get(n)
+                .ok_or_else(|| SegmentError::InvalidConfig(format!("{n} missing")))
+                .and_then(|t| Ok(t.detach().flatten_all()?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let flat = candle_core::Var::from_tensor(&Tensor::cat(&parts, 0)?)?;
+    let mut off = 0;
+    for (n, part) in names.iter().zip(&parts) {
+        let len = part.elem_count();
+        let shape = map[n].shape().clone();
+        let view = flat.as_tensor().narrow(0, off, len)?.reshape(shape)?;
+        map.insert(n.clone(), view);
+        off += len;
+    }
+    Ok(flat)
 }
 
 impl Block {
@@ -168,6 +223,7 @@ impl Block {
             weights_t: OnceLock::new(),
             weights_bf16: OnceLock::new(),
             weights_panels: OnceLock::new(),
+            flat: None,
         })
     }
 
@@ -257,13 +313,16 @@ impl Block {
             return Ok(None);
         }
         let hidden = self.fc1.w.dim(0)?;
-        let flat = Tensor::cat(
-            &params
-                .iter()
-                .map(|t| t.flatten_all())
-                .collect::<candle_core::Result<Vec<_>>>()?,
-            0,
-        )?;
+        let flat = match &self.flat {
+            Some(f) => f.clone(),
+            None => Tensor::cat(
+                &params
+                    .iter()
+                    .map(|t| t.flatten_all())
+                    .collect::<candle_core::Result<Vec<_>>>()?,
+                0,
+            )?,
+        };
         let op = fused::BlockTrain::new(self.heads, hidden, self.norm1.eps, bf16);
         Ok(Some(x.contiguous()?.apply_op2(&flat, op)?))
     }
@@ -515,6 +574,61 @@ impl Vit {
     /// checkpoints' bit-for-bit determinism are f32); the attention's per-head products stay f32.
     pub fn set_bf16_training(&mut self, on: bool) {
         self.prec.bf16_training = on;
+    }
+
+    /// Tells block `i` that its 14 parameters are contiguous slices of `flat`, a 1-D tensor
+    /// (typically a training variable), in the order norm1 weight and bias, qkv weight and
+    /// bias, proj weight and bias, ls1, norm2 weight and bias, fc1 weight and bias, fc2 weight
+    /// and bias, ls2. Its training op then takes `flat` as its input: no concatenation per
+    /// step, and candle's backprop adds the block's parameter gradient once, onto `flat`,
+    /// instead of through a node per parameter (3 passes over the 1.8 M values of a ViT-S
+    /// block, with a zeroed buffer each). Gradients and updates are the same bits.
+    ///
+    /// # Errors
+    /// [`SegmentError::InvalidConfig`] when `i` is not a block, a parameter is missing, or a
+    /// parameter is not the slice of `flat`'s storage it should be (checked by storage and
+    /// offset, not by value).
+    pub fn set_flat_block_params(&mut self, i: usize, flat: &Tensor) -> Result<()> {
+        let bad = |what: String| SegmentError::InvalidConfig(format!("block {i}: {what}"));
+        let block = self
+            .blocks
+            .get_mut(i)
+            .ok_or_else(|| bad("no such block".into()))?;
+        let params = block
+            .params()
+            .ok_or_else(|| bad("a layer has no bias".into()))?;
+        let (c, hidden) = (block.norm1.w.elem_count(), block.fc1.w.dim(0)?);
+        let lens = fused::block_param_lens(c, hidden);
+        if flat.rank() != 1 || flat.elem_count() != lens.iter().sum::<usize>() {
+            return Err(bad(format!(
+                "flat parameters of shape {:?}, want [{}]",
+                flat.dims(),
+                lens.iter().sum::<usize>()
+            )));
+        }
+        let at = |t: &Tensor| {
+            let (s, l) = t.storage_and_layout();
+            (
+                &*s as *const candle_core::Storage as usize,
+                l.start_offset(),
+                l.is_contiguous(),
+            )
+        };
+        let (base, start, _) = at(flat);
+        let mut off = start;
+        for (k, (t, len)) in params.iter().zip(lens).enumerate() {
+            let (p, o, contiguous) = at(t);
+            if p != base || o != off || !contiguous || t.elem_count() != len {
+                return Err(bad(format!(
+                    "parameter {k} is not flat[{}..{}]",
+                    off - start,
+                    off - start + len
+                )));
+            }
+            off += len;
+        }
+        block.flat = Some(flat.clone());
+        Ok(())
     }
 
     /// Whether this CPU and OS run the bf16 products (AMX tiles or AVX-512 BF16).
@@ -1087,6 +1201,89 @@ mod fused_tests {
             }
         }
         assert_eq!(checked, 6);
+    }
+
+    #[test]
+    fn a_block_on_one_flat_variable_gets_the_same_gradients() {
+        // The last block's 14 parameters as slices of one variable against a variable each:
+        // the same outputs and gradients, bit for bit; a tensor that is not their storage is
+        // refused.
+        let cfg = VitConfig::deploy_small();
+        let i = cfg.depth - 1;
+        let map = randomised_params(&cfg);
+        let names = block_param_names(i);
+        let img = randn(&[2, 3, 32, 32], 1.0, 51);
+        let run = |map: &TensorMap, flat: Option<&Tensor>| {
+            let mut vit = Vit::new(&cfg, map).unwrap();
+            if let Some(f) = flat {
+                vit.set_flat_block_params(i, f).unwrap();
+            }
+            let f = vit.features(&img, &[i]).unwrap();
+            let probe = randn(f[0].dims(), 1.0, 52);
+            let g = (&f[0] * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (f[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), g)
+        };
+        let mut each = map.clone();
+        let vars: Vec<candle_core::Var> = names
+            .iter()
+            .map(|n| {
+                let v = candle_core::Var::from_tensor(&map[n]).unwrap();
+                each.insert(n.clone(), v.as_tensor().clone());
+                v
+            })
+            .collect();
+        let parts: Vec<Tensor> = names
+            .iter()
+            .map(|n| map[n].flatten_all().unwrap())
+            .collect();
+        let flat = candle_core::Var::from_tensor(&Tensor::cat(&parts, 0).unwrap()).unwrap();
+        let mut sliced = map.clone();
+        let mut off = 0;
+        for (n, p) in names.iter().zip(&parts) {
+            let view = flat.as_tensor().narrow(0, off, p.elem_count()).unwrap();
+            sliced.insert(n.clone(), view.reshape(map[n].shape()).unwrap());
+            off += p.elem_count();
+        }
+        let (fa, ga) = run(&each, None);
+        let (fb, gb) = run(&sliced, Some(flat.as_tensor()));
+        assert_eq!(fa, fb);
+
+        let whole: Vec<f32> = gb.get(flat.as_tensor()).unwrap().to_vec1().unwrap();
+        let mut off = 0;
+        for (n, v) in names.iter().zip(&vars) {
+            let a: Vec<f32> = ga
+                .get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let b = &whole[off..off + a.len()];
+            assert!(
+                a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{n}"
+            );
+            off += a.len();
+        }
+        // Not the parameters' storage: refused, naming the block.
+        let mut vit = Vit::new(&cfg, &sliced).unwrap();
+        vit.set_flat_block_params(i, flat.as_tensor()).unwrap();
+        assert!(vit.blocks[i].flat.is_some());
+        let mut vit = Vit::new(&cfg, &sliced).unwrap();
+        let other = Tensor::cat(&parts, 0).unwrap();
+        let e = vit
+            .set_flat_block_params(i, &other)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&format!("block {i}")), "{e}");
+        assert!(vit
+            .set_flat_block_params(cfg.depth, flat.as_tensor())
+            .is_err());
     }
 
     #[test]
