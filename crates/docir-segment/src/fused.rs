@@ -370,10 +370,7 @@ fn matmul_train(
 ) -> candle_core::Result<()> {
     if crate::panels::available() && a.cs == 1 && m >= 48 && k > 0 {
         if let Some(p) = crate::panels::PackedF32::pack_mat(b.data, (b.rs, b.cs), (k, n)) {
-            let threads = match par {
-                Parallelism::Rayon(t) => t.max(1),
-                _ => 1,
-            };
+            let threads = threads_of(par);
             return crate::panels::matmul(dst, dst_rs, acc, a.data, a.rs, m, &p, scale, threads)
                 .map_err(candle_core::Error::Msg);
         }
@@ -387,6 +384,14 @@ pub(crate) fn threads() -> usize {
     candle_core::utils::get_num_threads()
         .min(rayon::current_num_threads())
         .max(1)
+}
+
+/// The thread count a [`Parallelism`] stands for.
+fn threads_of(par: Parallelism) -> usize {
+    match par {
+        Parallelism::Rayon(t) => t.max(1),
+        Parallelism::None => 1,
+    }
 }
 
 fn parallelism() -> Parallelism {
@@ -1316,8 +1321,27 @@ impl CustomOp3 for LinearTrain {
     }
 }
 
+/// `dst (+)= x · W` in bf16 with f32 sums, on `threads`, `W[k × n]` read from `w` as
+/// [`crate::amx::PackedBf16::pack`] reads it (`w[i · rs + j · cs]`) and packed for this call.
+fn linear_bf16_per_call(
+    dst: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    (k, n, rs, cs): (usize, usize, usize, usize),
+    start: crate::amx::Start<'_>,
+    threads: usize,
+) -> candle_core::Result<()> {
+    use crate::amx::{linear, PackedBf16};
+    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(k, n)).into_vec();
+    let p =
+        PackedBf16::pack_into(w, k, n, rs, cs, buf).ok_or_else(|| extent_error("linear weight"))?;
+    linear(dst, x, &p, start, threads).map_err(candle_core::Error::Msg)?;
+    recycle(p);
+    Ok(())
+}
+
 /// `y[rows × out] = x · wᵀ + b` (`w` in PyTorch's `[out × in]`), the bias written first.
-/// With `bf16` the product runs in bf16 with f32 sums ([`Products::Bf16`]).
+/// With `bf16` the product runs in bf16 with f32 sums ([`crate::amx`]).
 fn linear_train_forward(
     y: &mut [f32],
     x: &[f32],
@@ -1327,14 +1351,8 @@ fn linear_train_forward(
     bf16: bool,
 ) -> candle_core::Result<()> {
     if bf16 {
-        use crate::amx::{linear, PackedBf16, Start};
-        let buf = Scratch::<u16>::stale(PackedBf16::packed_len(inp, out)).into_vec();
-        let p = PackedBf16::pack_into(w, inp, out, 1, inp, buf)
-            .ok_or_else(|| extent_error("linear weight"))?;
-        let threads = threads();
-        linear(y, x, &p, Start::Bias(b), threads).map_err(candle_core::Error::Msg)?;
-        recycle(p);
-        return Ok(());
+        let start = crate::amx::Start::Bias(b);
+        return linear_bf16_per_call(y, x, w, (inp, out, 1, inp), start, threads());
     }
     fill_rows(y, b);
     matmul_train(
@@ -1347,24 +1365,6 @@ fn linear_train_forward(
         1.0,
         parallelism(),
     )
-}
-
-/// `dx[rows × inp] = g · w` in bf16 with f32 sums, on `threads`.
-fn input_grad_bf16(
-    dx: &mut [f32],
-    w: &[f32],
-    g: &[f32],
-    (inp, out): (usize, usize),
-    threads: usize,
-) -> candle_core::Result<()> {
-    use crate::amx::{linear, PackedBf16, Start};
-    // w[i < out][j < inp] at w[i · inp + j].
-    let buf = Scratch::<u16>::stale(PackedBf16::packed_len(out, inp)).into_vec();
-    let p = PackedBf16::pack_into(w, out, inp, inp, 1, buf)
-        .ok_or_else(|| extent_error("linear weight"))?;
-    linear(dx, g, &p, Start::Overwrite, threads).map_err(candle_core::Error::Msg)?;
-    recycle(p);
-    Ok(())
 }
 
 /// `dw[out × inp] = gᵀ · x` in bf16 with f32 sums, on `threads`: `x` packed as the second
@@ -1410,13 +1410,11 @@ fn linear_train_backward(
     (rows, inp, out): (usize, usize, usize),
     bf16: bool,
 ) -> candle_core::Result<()> {
-    let threads_of = |par| match par {
-        Parallelism::Rayon(t) => t.max(1),
-        _ => 1,
-    };
     let input_grad = |dx: &mut [f32], par| {
         if bf16 {
-            return input_grad_bf16(dx, w, g, (inp, out), threads_of(par));
+            // w[i < out][j < inp] at w[i · inp + j].
+            let start = crate::amx::Start::Overwrite;
+            return linear_bf16_per_call(dx, g, w, (out, inp, inp, 1), start, threads_of(par));
         }
         matmul_train(
             dx,

@@ -479,7 +479,6 @@ pub fn finetune(
         seg.set_flat_block_params(*i, flat)?;
     }
     seg.set_bf16_training(cfg.bf16_training);
-    let seg = seg;
     let vit = seg.backbone();
     let shards = Shards::new(match cfg.shards {
         0 => crate::fused::threads(),

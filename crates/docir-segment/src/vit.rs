@@ -1116,6 +1116,25 @@ mod fused_tests {
         }
     }
 
+    /// Block `layer`'s output features of `img` and the gradients of their sum against a
+    /// fixed random probe (seed `seed`): what the training tests compare.
+    fn probed_grads(
+        vit: &Vit,
+        img: &Tensor,
+        layer: usize,
+        seed: u64,
+    ) -> (Tensor, candle_core::backprop::GradStore) {
+        let f = vit.features(img, &[layer]).unwrap();
+        let probe = randn(f[0].dims(), 1.0, seed);
+        let g = (&f[0] * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        (f[0].clone(), g)
+    }
+
     /// Random parameters of `cfg` with the last two blocks and the final norm as variables.
     fn last_two_blocks_trained(cfg: &VitConfig) -> (TensorMap, Vec<(String, candle_core::Var)>) {
         let mut map = randomised_params(cfg);
@@ -1152,15 +1171,8 @@ mod fused_tests {
             let vit = Vit::new(&cfg, &map)
                 .unwrap()
                 .with_block_training_op(block_op);
-            let f = vit.features(&img, &[cfg.depth - 1]).unwrap();
-            let probe = randn(f[0].dims(), 1.0, 32);
-            let g = (&f[0] * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            (bits(&f[0]), g)
+            let (f, g) = probed_grads(&vit, &img, cfg.depth - 1, 32);
+            (bits(&f), g)
         };
         // On two threads a layer's two backward products run side by side, on one in turn:
         // the same bits either way.
@@ -1218,15 +1230,8 @@ mod fused_tests {
             if let Some(f) = flat {
                 vit.set_flat_block_params(i, f).unwrap();
             }
-            let f = vit.features(&img, &[i]).unwrap();
-            let probe = randn(f[0].dims(), 1.0, 52);
-            let g = (&f[0] * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            (f[0].flatten_all().unwrap().to_vec1::<f32>().unwrap(), g)
+            let (f, g) = probed_grads(&vit, &img, i, 52);
+            (f.flatten_all().unwrap().to_vec1::<f32>().unwrap(), g)
         };
         let mut each = map.clone();
         let vars: Vec<candle_core::Var> = names
@@ -1237,18 +1242,8 @@ mod fused_tests {
                 v
             })
             .collect();
-        let parts: Vec<Tensor> = names
-            .iter()
-            .map(|n| map[n].flatten_all().unwrap())
-            .collect();
-        let flat = candle_core::Var::from_tensor(&Tensor::cat(&parts, 0).unwrap()).unwrap();
         let mut sliced = map.clone();
-        let mut off = 0;
-        for (n, p) in names.iter().zip(&parts) {
-            let view = flat.as_tensor().narrow(0, off, p.elem_count()).unwrap();
-            sliced.insert(n.clone(), view.reshape(map[n].shape()).unwrap());
-            off += p.elem_count();
-        }
+        let flat = flatten_block_params(&mut sliced, i).unwrap();
         let (fa, ga) = run(&each, None);
         let (fb, gb) = run(&sliced, Some(flat.as_tensor()));
         assert_eq!(fa, fb);
@@ -1275,7 +1270,7 @@ mod fused_tests {
         vit.set_flat_block_params(i, flat.as_tensor()).unwrap();
         assert!(vit.blocks[i].flat.is_some());
         let mut vit = Vit::new(&cfg, &sliced).unwrap();
-        let other = Tensor::cat(&parts, 0).unwrap();
+        let other = flat.as_tensor().copy().unwrap();
         let e = vit
             .set_flat_block_params(i, &other)
             .unwrap_err()
@@ -1301,15 +1296,8 @@ mod fused_tests {
         let run = |bf16: bool| {
             let mut vit = Vit::new(&cfg, &map).unwrap();
             vit.set_bf16_training(bf16);
-            let f = vit.features(&img, &[cfg.depth - 1]).unwrap();
-            let probe = randn(f[0].dims(), 1.0, 42);
-            let g = (&f[0] * &probe)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            (f[0].clone(), g)
+            let (f, g) = probed_grads(&vit, &img, cfg.depth - 1, 42);
+            (f, g)
         };
         let ((f32_out, f32_g), (bf_out, bf_g)) = (run(false), run(true));
         let e = max_rel(&bf_out, &f32_out);
