@@ -79,6 +79,10 @@ enum Cmd {
         /// Output folder (default: the spec's `results`).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Replace a table that lists more finished runs than are found now (by default that
+        /// is refused: the missing runs' results would be lost).
+        #[arg(long)]
+        allow_fewer: bool,
     },
     /// The paper's Table 2: a cell's finished runs on the test episodes in distribution, with
     /// unseen colours and with distracting obstacles (`<out>/table2.{csv,md}`).
@@ -115,7 +119,11 @@ fn main() -> Result<()> {
         } => job(&spec, &stage, index, &device),
         Cmd::Slurm { spec, dir, submit } => slurm(&spec, dir, submit),
         Cmd::Status { spec } => status(&spec),
-        Cmd::Collect { spec, out } => collect(&spec, out),
+        Cmd::Collect {
+            spec,
+            out,
+            allow_fewer,
+        } => collect(&spec, out, allow_fewer),
         Cmd::Ood {
             spec,
             cell,
@@ -294,12 +302,15 @@ fn status(spec_path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn collect(spec_path: &Path, out: Option<PathBuf>) -> Result<()> {
+fn collect(spec_path: &Path, out: Option<PathBuf>, allow_fewer: bool) -> Result<()> {
     let spec = GridSpec::load(spec_path)?;
     let out = out.unwrap_or_else(|| spec.results.clone());
     std::fs::create_dir_all(&out)?;
     let (csv, rows) = results_csv(&spec);
     let csv_path = out.join(format!("{}.csv", spec.name));
+    if !allow_fewer {
+        docir::grid::check_not_fewer(&csv_path, rows)?;
+    }
     std::fs::write(&csv_path, csv)?;
     let md_path = out.join(format!("{}.md", spec.name));
     std::fs::write(&md_path, results_markdown(&spec))?;

@@ -77,6 +77,29 @@ fn smoke_in(dir: &Path) -> PathBuf {
     path
 }
 
+/// `grid status`'s summary line.
+fn grid_status(spec: &Path) -> serde_json::Value {
+    let status = Command::new(grid_bin())
+        .args(["status", "--spec"])
+        .arg(spec)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    serde_json::from_str(text.lines().last().unwrap()).unwrap()
+}
+
+/// Every file under `p` (or `p` itself).
+fn walk(p: &Path) -> Vec<PathBuf> {
+    if p.is_dir() {
+        std::fs::read_dir(p)
+            .unwrap()
+            .flat_map(|e| walk(&e.unwrap().path()))
+            .collect()
+    } else {
+        vec![p.to_path_buf()]
+    }
+}
+
 fn run_pool(spec: &Path) -> std::process::Output {
     Command::new(grid_bin())
         .args(["run", "--workers", "2", "--spec"])
@@ -262,9 +285,53 @@ fn the_pool_runs_pick_bank_place_survives_sigkill_and_reruns_only_what_is_broken
         );
     }
 
-    // A fresh checkout: no run directories, only the committed archive. The pool restores
-    // the results and the bank and trains nothing.
+    // A fresh checkout: no run directories, only the committed archive. `status` and
+    // `collect` read the archive: the table keeps every row and its figures.
     std::fs::remove_dir_all(dir.join("runs")).unwrap();
+    let status = grid_status(&spec_path);
+    assert_eq!(status["done"], 2, "{status}");
+    let png = table.join("smoke/curves/place-varying-2c1p.png");
+    std::fs::remove_file(&png).unwrap();
+    collect_into(&spec_path, &table);
+    assert_eq!(
+        std::fs::read_to_string(table.join("smoke.csv")).unwrap(),
+        csv,
+        "a fresh checkout's collect changed the table"
+    );
+    assert_eq!(std::fs::read_to_string(table.join("smoke.md")).unwrap(), md);
+    assert!(std::fs::metadata(&png).is_ok_and(|m| m.len() > 1000));
+    // With a run missing from both, collect refuses to replace the table with fewer rows,
+    // says why, and writes nothing.
+    let archived = dir.join("archive/smoke/runs");
+    let place_json = std::fs::read_dir(&archived)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .flat_map(|p| walk(&p))
+        .find(|p| p.to_string_lossy().contains("place"))
+        .unwrap();
+    let place_bytes = std::fs::read(&place_json).unwrap();
+    std::fs::remove_file(&place_json).unwrap();
+    assert_eq!(grid_status(&spec_path)["done"], 1);
+    let refused = Command::new(grid_bin())
+        .args(["collect", "--spec"])
+        .arg(&spec_path)
+        .arg("--out")
+        .arg(&table)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "collect replaced 2 rows by 1");
+    assert!(
+        err.contains("lists 2 finished runs and only 1"),
+        "no reason given: {err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(table.join("smoke.csv")).unwrap(),
+        csv
+    );
+    assert_eq!(std::fs::read_to_string(table.join("smoke.md")).unwrap(), md);
+    std::fs::write(&place_json, place_bytes).unwrap();
+    // The pool restores the results and the bank and trains nothing.
     let out = run_pool(&spec_path);
     assert!(
         out.status.success(),

@@ -55,6 +55,20 @@ pub enum GridError {
         /// What failed.
         message: String,
     },
+    /// `grid collect` found fewer finished runs than the table it would replace lists.
+    #[error(
+        "{path} lists {existing} finished runs and only {found} are in the run directories and \
+         the archive: refusing to replace it with fewer (restore the missing runs, or pass \
+         --allow-fewer to replace it anyway)"
+    )]
+    FewerResults {
+        /// The table.
+        path: String,
+        /// Runs it lists.
+        existing: usize,
+        /// Finished runs found now.
+        found: usize,
+    },
     /// A job's work failed (training, evaluation, the bank).
     #[error("{job}: {message}")]
     Job {
@@ -987,17 +1001,45 @@ pub enum RunState {
     Pending,
 }
 
-/// The state of a run from its directory.
+/// The state of a run: from its directory, else from the committed archive (a fresh
+/// checkout has no run directories, and its finished runs are the archive's). A run directory
+/// that is further along than the archive wins; an archived result short of a budget raised
+/// since counts as partial.
 pub fn run_state(spec: &GridSpec, k: &RunKey) -> RunState {
     let dir = spec.run_dir(k);
-    match read_result(&dir) {
-        Ok(r) if spec.is_final(k, &r) => RunState::Done(Box::new(r)),
-        Ok(r) if r.matches(k) => RunState::Partial(r.env_steps),
-        _ => match last_metrics_step(&dir) {
-            Some(s) => RunState::Partial(s),
-            None => RunState::Pending,
-        },
+    let local = match read_result(&dir) {
+        Ok(r) if spec.is_final(k, &r) => return RunState::Done(Box::new(r)),
+        Ok(r) if r.matches(k) => Some(r.env_steps),
+        _ => last_metrics_step(&dir),
+    };
+    match (archived_run(spec, k), local) {
+        (Some(r), _) if spec.is_final(k, &r) => RunState::Done(Box::new(r)),
+        (Some(r), s) => RunState::Partial(s.unwrap_or(0).max(r.env_steps)),
+        (None, Some(s)) => RunState::Partial(s),
+        (None, None) => RunState::Pending,
     }
+}
+
+/// Refuses to overwrite a results table that holds more finished runs than `rows`: a checkout
+/// whose run directories and archive lack runs the committed table has must not erase them.
+///
+/// # Errors
+/// [`GridError::FewerResults`] when `csv` already lists more runs; [`GridError::Io`] when it
+/// exists but cannot be read.
+pub fn check_not_fewer(csv: &Path, rows: usize) -> Result<(), GridError> {
+    let existing = match fs::read_to_string(csv) {
+        Ok(text) => text.lines().skip(1).filter(|l| !l.trim().is_empty()).count(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_err(csv, e)),
+    };
+    if rows < existing {
+        return Err(GridError::FewerResults {
+            path: csv.display().to_string(),
+            existing,
+            found: rows,
+        });
+    }
+    Ok(())
 }
 
 /// The `global_step` of the last complete row of a run's `metrics.csv`.
