@@ -53,9 +53,14 @@ struct Args {
     /// masks came from by role, the three DOCIR groups; the action as bars).
     #[arg(long)]
     gif: bool,
-    /// `sim` (default) or `franka` (real hardware; build with `--features hardware`).
+    /// `sim` (default), `franka` (real hardware; build with `--features hardware`) or
+    /// `twin`: the MuJoCo twin of `twin/` through the same drivers, unattended (its judge
+    /// lays out and scores each episode; the drivers' addresses default to the twin's).
     #[arg(long, default_value = "sim")]
     robot: String,
+    /// The twin's control server (`--robot twin`).
+    #[arg(long, default_value = "http://127.0.0.1:8780")]
+    twin_url: String,
     /// Franka FCI address (hardware).
     #[arg(long)]
     arm_ip: Option<String>,
@@ -175,8 +180,8 @@ fn main() -> Result<()> {
     };
     match args.robot.as_str() {
         "sim" => run_sim(&args, scene_cfg, &device),
-        "franka" => run_hardware(&args, scene_cfg, &device),
-        other => bail!("--robot {other}: expected `sim` or `franka`"),
+        "franka" | "twin" => run_hardware(&args, scene_cfg, &device),
+        other => bail!("--robot {other}: expected `sim`, `franka` or `twin`"),
     }
 }
 
@@ -304,12 +309,27 @@ fn run_episodes<A: Arm, C: Clock, G: Gripper, B: Camera, W: Camera>(
                 docir::video::save(&gif, &frames, 20.0)?;
             }
         }
+        let lost = r.link_lost;
         reports.push(r);
-        if interrupted() {
+        if interrupted() || lost {
             break;
         }
     }
     Ok(reports)
+}
+
+#[cfg(all(feature = "franka", feature = "robotiq"))]
+/// A session that lost a device's link ends as failed (exit code non-zero), after its
+/// summary: the episodes it ran still count.
+fn fail_on_lost_link(reports: &[EpisodeReport]) -> Result<()> {
+    match reports.iter().find(|r| r.link_lost) {
+        Some(r) => bail!(
+            "episode seed {} lost a device's link ({}): the session stopped",
+            r.seed,
+            r.fault.as_deref().unwrap_or("no detail")
+        ),
+        None => Ok(()),
+    }
 }
 
 /// Prints the success rates and per-stage latencies; the last line is the JSON summary.
@@ -385,14 +405,29 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
             "--true-masks needs the simulator's ground truth; a real robot has learned masks only"
         );
     }
-    let need = |v: &Option<String>, flag: &str| {
-        v.clone()
-            .ok_or_else(|| anyhow::anyhow!("--robot franka needs {flag}"))
+    let twin = args.robot == "twin";
+    // On the twin every address has a default: its servers on this machine.
+    let need = |v: &Option<String>, flag: &str, on_twin: &str| match v {
+        Some(v) => Ok(v.clone()),
+        None if twin => Ok(on_twin.to_string()),
+        None => Err(anyhow::anyhow!("--robot franka needs {flag}")),
     };
-    let ip = need(&args.arm_ip, "--arm-ip IP")?;
-    let gripper_spec = need(&args.gripper, "--gripper tcp:HOST:PORT|serial:DEV")?;
-    let base_spec = need(&args.camera_base, "--camera-base DEV")?;
-    let wrist_spec = need(&args.camera_wrist, "--camera-wrist DEV")?;
+    let ip = need(&args.arm_ip, "--arm-ip IP", "127.0.0.1")?;
+    let gripper_spec = need(
+        &args.gripper,
+        "--gripper tcp:HOST:PORT|serial:DEV",
+        "tcp:127.0.0.1:63352",
+    )?;
+    let base_spec = need(
+        &args.camera_base,
+        "--camera-base DEV",
+        "http://127.0.0.1:8781/camera/base/snapshot.jpg",
+    )?;
+    let wrist_spec = need(
+        &args.camera_wrist,
+        "--camera-wrist DEV",
+        "http://127.0.0.1:8781/camera/wrist/snapshot.jpg",
+    )?;
     let max_steps = scene_cfg.episode_steps() as usize;
     let mut controller = Controller::load(&args.policy, device)?;
     let mut learned = load_segmenter(args, device)?;
@@ -508,7 +543,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         return Ok(());
     }
     let confirm = |question: &str| -> Result<()> {
-        if args.yes {
+        if args.yes || twin {
             return Ok(());
         }
         print!("{question}; type `yes` to go on: ");
@@ -541,22 +576,32 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     rig.gripper
         .activate()
         .map_err(|e| anyhow::anyhow!("gripper activation: {e}"))?;
-    let mut scene = OperatorScene::new(
-        std::io::stdin().lock(),
-        std::io::stdout(),
-        if cubes.is_empty() {
-            classes.clone()
-        } else {
-            cubes
-        },
-        target,
-    )?;
+    let mut scene: Box<dyn Scene> = if twin {
+        if target.is_some() {
+            bail!(
+                "--robot twin draws each episode's target from its seed, as training does: no \
+                 --target"
+            );
+        }
+        twin_scene(&args.twin_url, &scene_cfg)?
+    } else {
+        Box::new(OperatorScene::new(
+            std::io::stdin().lock(),
+            std::io::stdout(),
+            if cubes.is_empty() {
+                classes.clone()
+            } else {
+                cubes
+            },
+            target,
+        )?)
+    };
     // Each motion (going home, an episode) runs in a session of its own: motion control is
     // stopped whenever the operator is asked something or the run ends, however it ends.
     let result = run_episodes(
         &mut rig,
-        "real",
-        &mut scene,
+        if twin { "twin" } else { "real" },
+        scene.as_mut(),
         &mut learned,
         &mut controller,
         args,
@@ -566,7 +611,20 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     println!("per-step log: {}", log_path.display());
     let reports = result?;
     summarise(Some(&reports), None, args);
-    Ok(())
+    fail_on_lost_link(&reports)
+}
+
+/// The twin's layouts and judge: each episode laid out as the training scene samples it.
+#[cfg(feature = "http")]
+fn twin_scene(url: &str, scene_cfg: &EnvConfig) -> Result<Box<dyn Scene>> {
+    let scene = docir::deploy::TwinScene::connect(url, scene_cfg.clone())
+        .with_context(|| format!("connecting to the twin at {url}"))?;
+    Ok(Box::new(scene))
+}
+
+#[cfg(not(feature = "http"))]
+fn twin_scene(_: &str, _: &EnvConfig) -> Result<Box<dyn Scene>> {
+    bail!("--robot twin needs the `http` feature (in `--features hardware`)")
 }
 
 /// A colour per segmentation id, stable across frames.

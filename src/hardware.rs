@@ -141,6 +141,9 @@ pub enum CameraSource {
     /// A V4L2 device at 640×480.
     #[cfg(feature = "v4l")]
     V4l(docir_robot::camera::V4lCamera),
+    /// A network camera: a snapshot per GET, with its capture time.
+    #[cfg(feature = "http")]
+    Http(docir_robot::http_camera::HttpCamera),
 }
 
 impl ErrorType for CameraSource {
@@ -153,6 +156,8 @@ impl Camera for CameraSource {
             CameraSource::Sequence(c) => c.resolution(),
             #[cfg(feature = "v4l")]
             CameraSource::V4l(c) => c.resolution(),
+            #[cfg(feature = "http")]
+            CameraSource::Http(c) => c.resolution(),
         }
     }
 
@@ -161,6 +166,8 @@ impl Camera for CameraSource {
             CameraSource::Sequence(c) => c.capture_into(rgb),
             #[cfg(feature = "v4l")]
             CameraSource::V4l(c) => c.capture_into(rgb),
+            #[cfg(feature = "http")]
+            CameraSource::Http(c) => c.capture_into(rgb),
         }
     }
 }
@@ -194,6 +201,9 @@ pub fn open_camera_native(spec: &str) -> Result<CameraSource, HardwareError> {
         spec: spec.to_string(),
         message,
     };
+    if spec.starts_with("http://") {
+        return open_http(spec).map_err(err);
+    }
     if Path::new(spec).is_dir() {
         Ok(CameraSource::Sequence(
             ImageSequenceCamera::open(spec, 20.0, true).map_err(|e| err(e.to_string()))?,
@@ -201,6 +211,19 @@ pub fn open_camera_native(spec: &str) -> Result<CameraSource, HardwareError> {
     } else {
         open_device(spec).map_err(err)
     }
+}
+
+#[cfg(feature = "http")]
+fn open_http(spec: &str) -> Result<CameraSource, String> {
+    use docir_robot::http_camera::{HttpCamera, HttpCameraConfig};
+    HttpCamera::connect(spec, HttpCameraConfig::default())
+        .map(CameraSource::Http)
+        .map_err(|e| e.to_string())
+}
+
+#[cfg(not(feature = "http"))]
+fn open_http(_spec: &str) -> Result<CameraSource, String> {
+    Err("this build has no network cameras (rebuild with `--features http`)".to_string())
 }
 
 #[cfg(feature = "v4l")]

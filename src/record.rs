@@ -171,7 +171,10 @@ where
     let n = waypoints.len();
     rig.gripper
         .open()
-        .map_err(|e| DeployError::Gripper { kind: e.kind() })?;
+        .map_err(|e| DeployError::Gripper {
+            kind: e.kind(),
+            message: e.to_string(),
+        })?;
     rig.session(|rig| {
         for (i, w) in waypoints.iter().enumerate() {
             let mut since = 0usize;

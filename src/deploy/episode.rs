@@ -18,6 +18,8 @@ use core::time::Duration;
 use docir_robot::Arm;
 use docir_robot::Camera;
 use docir_robot::Clock;
+use docir_robot::Decision;
+use docir_robot::Violation;
 use docir_robot::Gripper;
 use docir_sim::Observation;
 use docir_sim::Proprio;
@@ -93,7 +95,12 @@ where
         line.gripper = Some((gripper.position, gripper.grasped));
         line.gripper_cmd = done.gripper;
         if done.held {
-            line.note = Some("stale observation: the arm held".into());
+            line.note = Some(match done.decision {
+                Some(Decision::Refuse(Violation::ArmOutside { .. })) => {
+                    "the arm is just outside the envelope: held".into()
+                }
+                _ => "stale observation: the arm held".into(),
+            });
         }
         Ok(StepRecord {
             obs,
@@ -124,12 +131,14 @@ where
     ) -> Result<EpisodeReport, DeployError> {
         let target = scene.reset(seed)?;
         controller.reset();
+        self.edge_holds = 0;
         let mut report = EpisodeReport {
             seed,
             target: target.clone(),
             steps: 0,
             success: false,
             fault: None,
+            link_lost: false,
             timings: Vec::new(),
             records: Vec::new(),
         };
@@ -151,6 +160,7 @@ where
         let decided = match ran {
             Ok(decided) => decided,
             Err(e) => {
+                report.link_lost |= e.is_link_lost();
                 if report.fault.is_none() {
                     report.fault = Some(e.to_string());
                 }
@@ -218,7 +228,9 @@ where
                 }
                 Ok(false) => {}
                 Err(e) => {
-                    report.fault = stop(self, arm_error(e).to_string());
+                    let e = arm_error(e);
+                    report.link_lost = e.is_link_lost();
+                    report.fault = stop(self, e.to_string());
                     return Ok(true);
                 }
             }
@@ -234,6 +246,7 @@ where
                     }
                 }
                 Err(e) => {
+                    report.link_lost = e.is_link_lost();
                     report.fault = stop(self, e.to_string());
                     return Ok(true);
                 }

@@ -9,12 +9,14 @@ use docir_segment::SegmentError;
 #[non_exhaustive]
 pub enum DeployError {
     /// A camera gave no frame (dropped, timed out, disconnected).
-    #[error("{view} camera: {kind}")]
+    #[error("{view} camera: {kind}: {message}")]
     Camera {
         /// `base` or `wrist`.
         view: &'static str,
         /// What went wrong.
         kind: ErrorKind,
+        /// The driver's message.
+        message: String,
     },
     /// A frame of another size than the policy was trained on.
     #[error("{view} camera gives {got:?} frames, the policy expects {expected:?}")]
@@ -35,10 +37,12 @@ pub enum DeployError {
         message: String,
     },
     /// The gripper driver failed.
-    #[error("gripper: {kind}")]
+    #[error("gripper: {kind}: {message}")]
     Gripper {
         /// The error kind.
         kind: ErrorKind,
+        /// The driver's message (a Robotiq fault code, the OS's words).
+        message: String,
     },
     /// The target is in neither view's segmentation.
     #[error("the segmentation shows no `{target}` in either view")]
@@ -88,6 +92,21 @@ pub enum DeployError {
     Scene(String),
 }
 
+impl DeployError {
+    /// Whether a device's link is gone (disconnected, or no answer within its deadline): the
+    /// session cannot go on to another episode.
+    pub fn is_link_lost(&self) -> bool {
+        match self {
+            DeployError::Camera { kind, .. }
+            | DeployError::Arm { kind, .. }
+            | DeployError::Gripper { kind, .. } => {
+                matches!(kind, ErrorKind::Disconnected | ErrorKind::Timeout)
+            }
+            _ => false,
+        }
+    }
+}
+
 /// An arm driver's (or the envelope's) error, with its message.
 pub(super) fn arm_error<E: docir_robot::Error>(e: E) -> DeployError {
     DeployError::Arm {
@@ -98,7 +117,10 @@ pub(super) fn arm_error<E: docir_robot::Error>(e: E) -> DeployError {
 
 /// A gripper driver's error.
 pub(super) fn gripper_error<E: docir_robot::Error>(e: E) -> DeployError {
-    DeployError::Gripper { kind: e.kind() }
+    DeployError::Gripper {
+        kind: e.kind(),
+        message: e.to_string(),
+    }
 }
 
 /// A camera's error, naming the view.
@@ -106,5 +128,6 @@ pub(super) fn camera_error<E: docir_robot::Error>(view: &'static str) -> impl Fn
     move |e| DeployError::Camera {
         view,
         kind: e.kind(),
+        message: e.to_string(),
     }
 }

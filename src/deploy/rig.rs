@@ -54,7 +54,18 @@ pub struct Rig<A, C, G, B, W> {
     /// True while a motion session runs: a signal handler reads it to choose between ending
     /// the session at the next period (motion) and exiting at once (nothing moves).
     pub in_motion: Arc<AtomicBool>,
+    /// Consecutive steps held because the arm was measured just outside the envelope.
+    pub(super) edge_holds: usize,
 }
+
+/// How far outside the envelope's tolerance band a measured TCP may be and the loop still
+/// holds and goes on (a tracking overshoot at the box edge, sensor noise), metres. Farther out
+/// ends the episode.
+pub const EDGE_HOLD_M: f32 = 0.02;
+
+/// Consecutive steps the loop holds at the edge before it ends the episode (1 s at 20 Hz):
+/// an arm that stays outside is not coming back by itself.
+pub const MAX_EDGE_HOLDS: usize = 20;
 
 /// What [`Rig::check`] found, before anything moves.
 #[derive(Debug, Clone, PartialEq)]
@@ -97,6 +108,9 @@ pub struct EpisodeReport {
     pub success: bool,
     /// Why it ended early, if it did (fault or task failure).
     pub fault: Option<String>,
+    /// The fault was a device's lost link ([`DeployError::is_link_lost`]): no later episode
+    /// can run, and the session must end as failed.
+    pub link_lost: bool,
     /// Per-step timings.
     pub timings: Vec<StepTiming>,
     /// Per-step records, when asked for.
@@ -153,6 +167,7 @@ impl<A, C, G, B, W> Rig<A, C, G, B, W> {
             period,
             log: None,
             in_motion: Arc::new(AtomicBool::new(false)),
+            edge_holds: 0,
         }
     }
 }
@@ -162,7 +177,8 @@ impl<A, C, G, B, W> Rig<A, C, G, B, W> {
 pub(super) struct Commanded {
     pub(super) decision: Option<Decision>,
     pub(super) gripper: Option<f32>,
-    /// The envelope refused the stale observation: the arm held, nothing else was sent.
+    /// The envelope refused the observation (stale, or the arm just outside the box): the
+    /// arm held, nothing else was sent.
     pub(super) held: bool,
 }
 
@@ -235,7 +251,7 @@ where
         let now = self.arm.now_us();
         if let Some(v) = self.arm.envelope().would_refuse(&cmd, state, now) {
             self.arm.hold().map_err(arm_error)?;
-            if let Violation::Stale { .. } = v {
+            if self.holds_on(v) {
                 return Ok(Commanded {
                     decision: Some(Decision::Refuse(v)),
                     gripper: None,
@@ -251,13 +267,18 @@ where
         let sent = self.arm.command_ee_delta(&cmd);
         let decision = self.arm.last_decision();
         match sent {
-            Ok(()) => Ok(Commanded {
-                decision,
-                gripper: Some(g.as_action()),
-                held: false,
-            }),
-            // Perception took too long between the check and the send: hold, go on.
-            Err(SafeArmError::Safety(SafetyError::Refused(Violation::Stale { .. }))) => {
+            Ok(()) => {
+                self.edge_holds = 0;
+                Ok(Commanded {
+                    decision,
+                    gripper: Some(g.as_action()),
+                    held: false,
+                })
+            }
+            // Perception took too long between the check and the send, or the arm's fresh
+            // state (read again by the envelope) lies just outside: hold, go on.
+            // (The envelope has told the arm to hold already.)
+            Err(SafeArmError::Safety(SafetyError::Refused(v))) if self.holds_on(v) => {
                 Ok(Commanded {
                     decision,
                     gripper: Some(g.as_action()),
@@ -265,6 +286,21 @@ where
                 })
             }
             Err(e) => Err(arm_error(e)),
+        }
+    }
+
+    /// Whether a refusal holds the arm for this step and the loop goes on: a stale
+    /// observation, or the arm measured at most [`EDGE_HOLD_M`] outside the envelope for at
+    /// most [`MAX_EDGE_HOLDS`] steps in a row. Anything else ends the episode.
+    fn holds_on(&mut self, v: Violation) -> bool {
+        match v {
+            Violation::Stale { .. } => true,
+            Violation::ArmOutside { position } => {
+                self.edge_holds += 1;
+                self.arm.envelope().outside_by_m(&position) <= EDGE_HOLD_M
+                    && self.edge_holds <= MAX_EDGE_HOLDS
+            }
+            _ => false,
         }
     }
 

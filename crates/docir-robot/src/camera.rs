@@ -65,6 +65,28 @@ pub enum CameraError {
     /// No frame arrived within the timeout.
     #[error("camera: no frame from {0} within the timeout")]
     Timeout(String),
+    /// A network camera's request failed (refused, timed out, another status, a malformed
+    /// answer).
+    #[error("camera: {url}: {message}")]
+    Http {
+        /// The snapshot URL.
+        url: String,
+        /// The class of failure.
+        kind: ErrorKind,
+        /// What failed.
+        message: String,
+    },
+    /// A frame older than the camera's maximum age (or stamped in the future by more than
+    /// it) arrived: it is not used.
+    #[error("camera: {url}: the frame is {age_ms:.1} ms old on arrival (at most {max_ms:.0} ms allowed): not used")]
+    Stale {
+        /// The snapshot URL.
+        url: String,
+        /// Now minus its capture time, ms (negative: stamped in the future).
+        age_ms: f64,
+        /// The limit, ms.
+        max_ms: f64,
+    },
 }
 
 impl Error for CameraError {
@@ -76,6 +98,8 @@ impl Error for CameraError {
             CameraError::BufferSize { .. } => ErrorKind::InvalidCommand,
             CameraError::EndOfSequence => ErrorKind::FrameDropped,
             CameraError::Timeout(_) => ErrorKind::Timeout,
+            CameraError::Http { kind, .. } => *kind,
+            CameraError::Stale { .. } => ErrorKind::FrameDropped,
         }
     }
 }

@@ -257,6 +257,11 @@ pub struct EnvelopeStats {
     pub refused: u64,
     /// Stops commanded by the watchdog.
     pub watchdog_stops: u64,
+    /// Clamp warnings logged ([`LimitStrategy::ClampWithWarn`]).
+    pub warnings: u64,
+    /// Clamp warnings left out because one was logged less than [`WARN_INTERVAL_US`] before
+    /// (an arm lagging for a whole episode clamps every step); the next warning counts them.
+    pub warnings_suppressed: u64,
     /// The latest violation, if any.
     pub last_violation: Option<Violation>,
 }
@@ -275,10 +280,16 @@ pub enum Decision {
     Refuse(Violation),
 }
 
+/// Least time between two clamp warnings, µs: at 20 Hz a lagging arm would otherwise log one
+/// every step.
+pub const WARN_INTERVAL_US: u64 = 1_000_000;
+
 /// Limits on TCP commands, with a watchdog. `no_std`, no allocation.
 #[derive(Debug, Clone)]
 pub struct SafetyEnvelope {
     cfg: EnvelopeConfig,
+    last_warn_us: Option<u64>,
+    unwarned: u64,
     last_emit_us: Option<u64>,
     last_fresh_us: Option<u64>,
     stopped: bool,
@@ -352,6 +363,8 @@ impl SafetyEnvelope {
         }
         Ok(Self {
             cfg,
+            last_warn_us: None,
+            unwarned: 0,
             last_emit_us: None,
             last_fresh_us: None,
             stopped: false,
@@ -389,6 +402,27 @@ impl SafetyEnvelope {
         };
         let by_speed = self.cfg.max_speed_mps * (dt_us as f32 * 1e-6);
         self.cfg.max_step_m.min(by_speed)
+    }
+
+    /// Logs a clamp, at most once per [`WARN_INTERVAL_US`]; the ones left out are counted
+    /// and named in the next warning.
+    fn warn(&mut self, v: Violation, now_us: u64) {
+        let due = self
+            .last_warn_us
+            .is_none_or(|t| now_us.saturating_sub(t) >= WARN_INTERVAL_US);
+        if !due {
+            self.unwarned += 1;
+            self.stats.warnings_suppressed += 1;
+            return;
+        }
+        match core::mem::take(&mut self.unwarned) {
+            0 => log::warn!("safety envelope clamped a command: {v}"),
+            n => log::warn!(
+                "safety envelope clamped a command: {v} ({n} more clamps since the last warning)"
+            ),
+        }
+        self.stats.warnings += 1;
+        self.last_warn_us = Some(now_us);
     }
 
     fn refuse(&mut self, v: Violation) -> Decision {
@@ -456,7 +490,7 @@ impl SafetyEnvelope {
                 self.stats.clamped += 1;
                 self.stats.last_violation = Some(v);
                 if self.cfg.strategy == LimitStrategy::ClampWithWarn {
-                    log::warn!("safety envelope clamped a command: {v}");
+                    self.warn(v, now_us);
                 }
             }
         }
@@ -494,6 +528,15 @@ impl SafetyEnvelope {
         // an arm that does not follow at all.
         let lead_m = dist(&a, &p);
         (lead_m > 2.0 * self.cfg.max_lead_m).then_some(Violation::Lead { lead_m })
+    }
+
+    /// How far `p` lies outside the box grown by the position tolerance, metres (0 inside):
+    /// a deployment loop holds through a small excursion at the edge (tracking overshoot,
+    /// sensor noise) and stops on a large one.
+    pub fn outside_by_m(&self, p: &Vec3) -> f32 {
+        let t = self.tolerance_box();
+        let d = [0, 1, 2].map(|i| (t.min[i] - p[i]).max(p[i] - t.max[i]).max(0.0));
+        norm(&d)
     }
 
     /// The box grown by the position tolerance: where a *measured* position may lie.
@@ -958,6 +1001,22 @@ mod tests {
                 Decision::Refuse(Violation::ArmOutside { .. })
             ));
         }
+    }
+
+    #[test]
+    fn a_command_clamped_every_step_warns_once_a_second_and_counts_the_rest() {
+        let mut e = env(LimitStrategy::ClampWithWarn);
+        let s = state_at([0.5, 0.0, 0.3]);
+        // 60 steps at 20 Hz, each one too long: 3 s of clamps.
+        for i in 0..60u64 {
+            let now = i * 50_000;
+            let d = e.filter(&EeDeltaCommand::new([0.1, 0.0, 0.0], now), &s, now);
+            assert!(matches!(d, Decision::Move { clamped: Some(_), .. }));
+        }
+        let st = e.stats();
+        assert_eq!(st.clamped, 60);
+        assert_eq!(st.warnings, 3, "one at 0 s, 1 s and 2 s");
+        assert_eq!(st.warnings + st.warnings_suppressed, st.clamped);
     }
 
     #[test]

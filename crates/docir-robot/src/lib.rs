@@ -19,6 +19,8 @@ pub mod robotiq_peer;
 
 #[cfg(feature = "franka")]
 pub mod franka;
+#[cfg(feature = "http")]
+pub mod http_camera;
 #[cfg(feature = "robotiq")]
 pub mod robotiq;
 #[cfg(feature = "sim")]
@@ -26,7 +28,7 @@ pub mod sim;
 
 pub use envelope::{
     Decision, EnvelopeConfig, EnvelopeStats, LimitStrategy, Recover, SafeArm, SafeArmError,
-    SafetyEnvelope, SafetyError, Violation, Workspace,
+    SafetyEnvelope, SafetyError, Violation, Workspace, WARN_INTERVAL_US,
 };
 pub use error::{Error, ErrorKind, ErrorType};
 #[cfg(feature = "std")]

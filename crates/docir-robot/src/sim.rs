@@ -437,6 +437,11 @@ impl Arm for SimArm {
     fn hold(&mut self) -> Result<(), SimRobotError> {
         let mut g = self.0.lock();
         g.queue.clear();
+        if g.env.needs_reset() {
+            // The episode is over and nothing moves: holding is already true, and stepping
+            // an ended episode is an error.
+            return Ok(());
+        }
         let gripper = g.gripper;
         g.step(Action {
             delta: [0.0; 3],
