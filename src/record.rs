@@ -169,12 +169,10 @@ where
         Ok(())
     };
     let n = waypoints.len();
-    rig.gripper
-        .open()
-        .map_err(|e| DeployError::Gripper {
-            kind: e.kind(),
-            message: e.to_string(),
-        })?;
+    rig.gripper.open().map_err(|e| DeployError::Gripper {
+        kind: e.kind(),
+        message: e.to_string(),
+    })?;
     rig.session(|rig| {
         for (i, w) in waypoints.iter().enumerate() {
             let mut since = 0usize;

@@ -721,3 +721,105 @@ fn an_ocr_policy_takes_the_objects_in_view_as_its_slots() {
     assert!(controller.ocr_observation(&small).unwrap().is_none());
     assert!(tiny_controller(6).ocr_observation(&obs).unwrap().is_none());
 }
+
+/// A simulated arm whose measured TCP is reported `out_m` beyond the envelope's tolerance
+/// band in +x: what a tracking overshoot or sensor noise at the box edge looks like.
+struct EdgeArm {
+    inner: docir::robot::sim::SimArm,
+    x: f32,
+}
+
+impl docir::robot::ErrorType for EdgeArm {
+    type Error = docir::robot::sim::SimRobotError;
+}
+
+impl Arm for EdgeArm {
+    fn state(&mut self) -> Result<ArmState, Self::Error> {
+        let mut s = self.inner.state()?;
+        s.ee_pos[0] = self.x;
+        Ok(s)
+    }
+    fn command_ee_delta(&mut self, cmd: &EeDeltaCommand) -> Result<(), Self::Error> {
+        self.inner.command_ee_delta(cmd)
+    }
+    fn hold(&mut self) -> Result<(), Self::Error> {
+        self.inner.hold()
+    }
+}
+
+/// Runs one episode of `steps` with the arm measured `out_m` outside the tolerance band and
+/// returns the report and the run log's step notes.
+fn edge_episode(out_m: f32, steps: usize) -> (EpisodeReport, Vec<String>) {
+    let robot = sim_robot(0);
+    let cfg = robot.envelope_config(LimitStrategy::Clamp);
+    let envelope = SafetyEnvelope::new(cfg).unwrap();
+    let x = envelope.effective_box().max[0] + cfg.position_tolerance_m + out_m;
+    let arm = EdgeArm {
+        inner: robot.arm(),
+        x,
+    };
+    let mut rig = Rig::new(
+        SafeArm::new(arm, envelope, robot.clock()),
+        robot.gripper(),
+        robot.base_camera(),
+        robot.wrist_camera(),
+        robot.max_step_m(),
+        None,
+    );
+    let dir = std::env::temp_dir().join(format!("docir-edge-{}-{out_m}", std::process::id()));
+    let path = dir.join("run.jsonl");
+    rig.log = Some(RunLog::create(&path).unwrap());
+    let mut scene = SimScene::new(robot.clone());
+    let obs = robot.reset(5).unwrap();
+    let mut controller = tiny_controller(obs.id_map.num_objects());
+    let mut truth = TrueMasks::new(robot.clone());
+    let r = rig
+        .episode(
+            &mut scene,
+            &mut truth,
+            &mut controller,
+            5,
+            steps,
+            false,
+            &|| false,
+        )
+        .unwrap();
+    drop(rig);
+    let notes = std::fs::read_to_string(&path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|l| l["event"] == "step")
+        .map(|l| l["note"].as_str().unwrap_or("").to_string())
+        .collect();
+    std::fs::remove_dir_all(&dir).ok();
+    (r, notes)
+}
+
+#[test]
+fn an_arm_just_outside_the_envelope_holds_and_the_episode_goes_on() {
+    use docir::deploy::{EDGE_HOLD_M, MAX_EDGE_HOLDS};
+    // Within the edge band, for fewer steps than the limit: every step holds, no fault, and
+    // the episode ends by the scene's verdict (a hold on the simulated arm never steps an
+    // episode that has ended).
+    let (r, notes) = edge_episode(EDGE_HOLD_M / 2.0, MAX_EDGE_HOLDS / 2);
+    assert!(r.fault.is_none(), "{:?}", r.fault);
+    assert_eq!(notes.len(), MAX_EDGE_HOLDS / 2);
+    assert!(
+        notes
+            .iter()
+            .all(|n| n.contains("just outside the envelope")),
+        "{notes:?}"
+    );
+    // Held for longer than the limit: the episode ends with the envelope's refusal.
+    let (r, notes) = edge_episode(EDGE_HOLD_M / 2.0, 3 * MAX_EDGE_HOLDS);
+    let fault = r.fault.expect("an arm that stays outside ends the episode");
+    assert!(fault.contains("outside the envelope"), "{fault}");
+    assert_eq!(notes.len(), MAX_EDGE_HOLDS);
+    assert!(!r.link_lost);
+    // Far outside: refused at once, nothing held.
+    let (r, notes) = edge_episode(2.0 * EDGE_HOLD_M, 10);
+    let fault = r.fault.expect("far outside ends the episode");
+    assert!(fault.contains("outside the envelope"), "{fault}");
+    assert!(notes.is_empty(), "{notes:?}");
+}

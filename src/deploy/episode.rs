@@ -6,6 +6,7 @@ use super::controller::StepTiming;
 use super::error::arm_error;
 use super::error::DeployError;
 use super::log::fill_verdict;
+use super::log::EnvelopeCounts;
 use super::log::LogLine;
 use super::perception::Perception;
 use super::perception::Segmented;
@@ -19,8 +20,8 @@ use docir_robot::Arm;
 use docir_robot::Camera;
 use docir_robot::Clock;
 use docir_robot::Decision;
-use docir_robot::Violation;
 use docir_robot::Gripper;
+use docir_robot::Violation;
 use docir_sim::Observation;
 use docir_sim::Proprio;
 use std::time::Instant;
@@ -132,6 +133,7 @@ where
         let target = scene.reset(seed)?;
         controller.reset();
         self.edge_holds = 0;
+        let stats_at_start = *self.arm.envelope().stats();
         let mut report = EpisodeReport {
             seed,
             target: target.clone(),
@@ -185,6 +187,10 @@ where
         } else {
             report.fault.clone().unwrap_or_default()
         });
+        end.envelope = Some(EnvelopeCounts::between(
+            &stats_at_start,
+            self.arm.envelope().stats(),
+        ));
         self.log(end)?;
         Ok(report)
     }

@@ -2,7 +2,7 @@
 
 use super::controller::StepTiming;
 use super::error::DeployError;
-use docir_robot::Decision;
+use docir_robot::{Decision, EnvelopeStats};
 use std::path::Path;
 use std::time::Instant;
 
@@ -50,6 +50,40 @@ pub struct LogLine {
     pub gripper_cmd: Option<f32>,
     /// A fault or outcome, in words.
     pub note: Option<String>,
+    /// On `episode_end`: what the safety envelope did during the episode.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub envelope: Option<EnvelopeCounts>,
+}
+
+/// The safety envelope's decisions over one episode (the `episode_end` line): clamp warnings
+/// are rate-limited in the log output, so their count is kept here.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct EnvelopeCounts {
+    /// Commands the envelope saw.
+    pub commands: u64,
+    /// Commands it clamped.
+    pub clamped: u64,
+    /// Commands it refused.
+    pub refused: u64,
+    /// Clamp warnings written to the log output.
+    pub warnings: u64,
+    /// Clamp warnings held back by the rate limit.
+    pub warnings_suppressed: u64,
+}
+
+impl EnvelopeCounts {
+    /// The counts between two snapshots of the envelope's statistics.
+    pub fn between(before: &EnvelopeStats, after: &EnvelopeStats) -> Self {
+        Self {
+            commands: after.commands.saturating_sub(before.commands),
+            clamped: after.clamped.saturating_sub(before.clamped),
+            refused: after.refused.saturating_sub(before.refused),
+            warnings: after.warnings.saturating_sub(before.warnings),
+            warnings_suppressed: after
+                .warnings_suppressed
+                .saturating_sub(before.warnings_suppressed),
+        }
+    }
 }
 
 impl LogLine {
@@ -70,6 +104,7 @@ impl LogLine {
             gripper: None,
             gripper_cmd: None,
             note: None,
+            envelope: None,
         }
     }
 }

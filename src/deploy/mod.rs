@@ -31,7 +31,7 @@ mod twin;
 
 pub use controller::{Controller, StepTiming};
 pub use error::DeployError;
-pub use log::{LogLine, RunLog};
+pub use log::{EnvelopeCounts, LogLine, RunLog};
 pub use perception::{resolve_target, LearnedMasks, Perception, Segmented, TrueMasks};
 pub use rig::{EpisodeReport, Rig, RigCheck, SimRig, StepRecord, EDGE_HOLD_M, MAX_EDGE_HOLDS};
 pub use scene::{OperatorScene, Outcome, Scene, SimScene};

@@ -9,6 +9,7 @@ use super::scene::Outcome;
 use super::scene::Scene;
 use docir_sim::scene::ObjectKind;
 use docir_sim::scene::Shape;
+use docir_sim::Env as _;
 use docir_sim::EnvConfig;
 use docir_sim::SimEnv;
 use serde::Deserialize;
@@ -131,7 +132,13 @@ impl TwinScene {
                     v["half_extents"] = json!([half, half, half]);
                     v["mass"] = json!(CUBE_MASS_KG);
                 }
-                (ObjectKind::Plate, Shape::Cylinder { radius, half_height }) => {
+                (
+                    ObjectKind::Plate,
+                    Shape::Cylinder {
+                        radius,
+                        half_height,
+                    },
+                ) => {
                     v["kind"] = json!("plate");
                     v["radius"] = json!(radius);
                     v["half_height"] = json!(half_height);
@@ -145,7 +152,7 @@ impl TwinScene {
             }
             objects.push(v);
         }
-        let task = &self.env.config().task;
+        let task = &self.env.config().task_params;
         let body = json!({
             "seed": seed,
             "task": "pick",

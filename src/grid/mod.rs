@@ -1028,7 +1028,11 @@ pub fn run_state(spec: &GridSpec, k: &RunKey) -> RunState {
 /// exists but cannot be read.
 pub fn check_not_fewer(csv: &Path, rows: usize) -> Result<(), GridError> {
     let existing = match fs::read_to_string(csv) {
-        Ok(text) => text.lines().skip(1).filter(|l| !l.trim().is_empty()).count(),
+        Ok(text) => text
+            .lines()
+            .skip(1)
+            .filter(|l| !l.trim().is_empty())
+            .count(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(io_err(csv, e)),
     };

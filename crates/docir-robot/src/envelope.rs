@@ -1011,7 +1011,13 @@ mod tests {
         for i in 0..60u64 {
             let now = i * 50_000;
             let d = e.filter(&EeDeltaCommand::new([0.1, 0.0, 0.0], now), &s, now);
-            assert!(matches!(d, Decision::Move { clamped: Some(_), .. }));
+            assert!(matches!(
+                d,
+                Decision::Move {
+                    clamped: Some(_),
+                    ..
+                }
+            ));
         }
         let st = e.stats();
         assert_eq!(st.clamped, 60);

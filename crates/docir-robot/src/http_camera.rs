@@ -235,7 +235,7 @@ mod tests {
     use crate::error::Error;
     use std::io::{BufRead, BufReader, Write};
     use std::net::TcpListener;
-    use std::sync::atomic::{AtomicI64, Ordering};
+    use core::sync::atomic::{AtomicI64, Ordering};
     use std::sync::Arc;
 
     fn png(w: u32, h: u32, v: u8) -> Vec<u8> {
@@ -336,7 +336,11 @@ mod tests {
         let t = std::time::Instant::now();
         let e = HttpCamera::connect(&url, HttpCameraConfig::default()).unwrap_err();
         assert_eq!(e.kind(), ErrorKind::Timeout, "{e}");
-        assert!(t.elapsed() < Duration::from_millis(900), "{:?}", t.elapsed());
+        assert!(
+            t.elapsed() < Duration::from_millis(900),
+            "{:?}",
+            t.elapsed()
+        );
         drop(listener);
     }
 

@@ -626,6 +626,33 @@ mod tests {
     }
 
     #[test]
+    fn holding_after_the_episode_ended_moves_nothing_and_is_not_an_error() {
+        let cfg = docir_sim::EnvConfig {
+            max_steps: 2,
+            ..docir_sim::EnvConfig::default()
+        };
+        let robot = SimRobot::new(
+            docir_sim::SimEnv::new(cfg).unwrap(),
+            SimRobotConfig::default(),
+            0,
+        )
+        .unwrap();
+        robot.reset(0).unwrap();
+        let mut arm = robot.arm();
+        let cmd = EeDeltaCommand {
+            delta: [0.01, 0.0, 0.0],
+            stamp_us: 0,
+        };
+        arm.command_ee_delta(&cmd).unwrap();
+        arm.command_ee_delta(&cmd).unwrap();
+        let before = arm.state().unwrap();
+        // The episode has ended: a further command is an error, a hold is not.
+        assert!(arm.command_ee_delta(&cmd).is_err());
+        arm.hold().unwrap();
+        assert_eq!(arm.state().unwrap().ee_pos, before.ee_pos);
+    }
+
+    #[test]
     fn the_training_envelope_is_the_simulated_robots() {
         let cfg = docir_sim::EnvConfig::default();
         let setup = docir_sim::RobotSetup::new(&cfg).unwrap();
