@@ -799,11 +799,12 @@ fn edge_episode(out_m: f32, steps: usize) -> (EpisodeReport, Vec<String>) {
 #[test]
 fn an_arm_just_outside_the_envelope_holds_and_the_episode_goes_on() {
     use docir::deploy::{EDGE_HOLD_M, MAX_EDGE_HOLDS};
-    // Within the edge band, for fewer steps than the limit: every step holds, no fault, and
-    // the episode ends by the scene's verdict (a hold on the simulated arm never steps an
-    // episode that has ended).
+    // Within the edge band, for fewer steps than the limit: every step holds and the episode
+    // runs out its budget and ends by the scene's verdict, not by a refusal (a hold on the
+    // simulated arm never steps an episode that has ended).
     let (r, notes) = edge_episode(EDGE_HOLD_M / 2.0, MAX_EDGE_HOLDS / 2);
-    assert!(r.fault.is_none(), "{:?}", r.fault);
+    let budget = format!("not solved within {} steps", MAX_EDGE_HOLDS / 2);
+    assert_eq!(r.fault.as_deref(), Some(budget.as_str()));
     assert_eq!(notes.len(), MAX_EDGE_HOLDS / 2);
     assert!(
         notes

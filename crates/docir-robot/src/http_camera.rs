@@ -233,9 +233,9 @@ impl CameraError {
 mod tests {
     use super::*;
     use crate::error::Error;
+    use core::sync::atomic::{AtomicI64, Ordering};
     use std::io::{BufRead, BufReader, Write};
     use std::net::TcpListener;
-    use core::sync::atomic::{AtomicI64, Ordering};
     use std::sync::Arc;
 
     fn png(w: u32, h: u32, v: u8) -> Vec<u8> {
