@@ -120,6 +120,11 @@ struct Args {
     /// tolerance of lost 1 kHz cycles; raise it only for simulators on a loaded machine).
     #[arg(long, default_value_t = 20)]
     max_state_age_ms: u64,
+    /// Hardware: the control period, ms. The policy was trained on a kinematic arm that
+    /// reaches each step's target within the step; the Franka's trajectory generator
+    /// (0.3 m/s, 1 m/s²) needs longer than 50 ms for a full 2.5 cm step on every axis.
+    #[arg(long, default_value_t = 50)]
+    period_ms: u64,
 }
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -400,12 +405,13 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     use docir::robot::robotiq::RobotiqConfig;
     use docir::robot::{SafeArm, SafetyEnvelope, StdClock};
 
-    if args.true_masks {
+    let twin = args.robot == "twin";
+    if args.true_masks && !twin {
         bail!(
-            "--true-masks needs the simulator's ground truth; a real robot has learned masks only"
+            "--true-masks needs a simulator's ground truth (--robot sim or twin); a real robot \
+             has learned masks only"
         );
     }
-    let twin = args.robot == "twin";
     // On the twin every address has a default: its servers on this machine.
     let need = |v: &Option<String>, flag: &str, on_twin: &str| match v {
         Some(v) => Ok(v.clone()),
@@ -450,7 +456,8 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     let f_t_ee = setup.flange_to_tcp_column_major();
     let home = setup.home_position();
     let mut env_cfg = docir::robot::sim::training_envelope(&setup, LimitStrategy::ClampWithWarn);
-    env_cfg.watchdog_us = 200_000;
+    // The watchdog must outlast a period, with room for one late step.
+    env_cfg.watchdog_us = 200_000.max(3 * 1000 * args.period_ms);
     env_cfg.max_command_age_us = 100_000;
     let envelope =
         SafetyEnvelope::new(env_cfg).map_err(|e| anyhow::anyhow!("safety envelope: {e:?}"))?;
@@ -490,7 +497,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         base,
         wrist,
         setup.max_step as f32,
-        Some(core::time::Duration::from_millis(50)),
+        Some(core::time::Duration::from_millis(args.period_ms)),
     );
     rig.in_motion = IN_MOTION.clone();
     let log_path = args
@@ -576,6 +583,7 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     rig.gripper
         .activate()
         .map_err(|e| anyhow::anyhow!("gripper activation: {e}"))?;
+    let mut true_masks: Option<Box<dyn Perception>> = None;
     let mut scene: Box<dyn Scene> = if twin {
         if target.is_some() {
             bail!(
@@ -583,7 +591,9 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
                  --target"
             );
         }
-        twin_scene(&args.twin_url, &scene_cfg)?
+        let (scene, truth) = twin_scene(&args.twin_url, &scene_cfg, [&base_spec, &wrist_spec])?;
+        true_masks = args.true_masks.then_some(truth);
+        scene
     } else {
         Box::new(OperatorScene::new(
             std::io::stdin().lock(),
@@ -602,7 +612,10 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
         &mut rig,
         if twin { "twin" } else { "real" },
         scene.as_mut(),
-        &mut learned,
+        match true_masks.as_mut() {
+            Some(t) => t.as_mut(),
+            None => &mut learned,
+        },
         &mut controller,
         args,
         max_steps,
@@ -610,20 +623,34 @@ fn run_hardware(args: &Args, scene_cfg: EnvConfig, device: &candle_core::Device)
     );
     println!("per-step log: {}", log_path.display());
     let reports = result?;
-    summarise(Some(&reports), None, args);
+    if true_masks.is_some() {
+        summarise(None, Some(&reports), args);
+    } else {
+        summarise(Some(&reports), None, args);
+    }
     fail_on_lost_link(&reports)
 }
 
-/// The twin's layouts and judge: each episode laid out as the training scene samples it.
+/// The twin's layouts and judge (each episode laid out as the training scene samples it), and
+/// its own segmentation of the two camera views.
 #[cfg(feature = "http")]
-fn twin_scene(url: &str, scene_cfg: &EnvConfig) -> Result<Box<dyn Scene>> {
+fn twin_scene(
+    url: &str,
+    scene_cfg: &EnvConfig,
+    views: [&str; 2],
+) -> Result<(Box<dyn Scene>, Box<dyn Perception>)> {
     let scene = docir::deploy::TwinScene::connect(url, scene_cfg.clone())
         .with_context(|| format!("connecting to the twin at {url}"))?;
-    Ok(Box::new(scene))
+    let truth = scene.true_masks(views)?;
+    Ok((Box::new(scene), Box::new(truth)))
 }
 
 #[cfg(not(feature = "http"))]
-fn twin_scene(_: &str, _: &EnvConfig) -> Result<Box<dyn Scene>> {
+fn twin_scene(
+    _: &str,
+    _: &EnvConfig,
+    _: [&str; 2],
+) -> Result<(Box<dyn Scene>, Box<dyn Perception>)> {
     bail!("--robot twin needs the `http` feature (in `--features hardware`)")
 }
 

@@ -6,6 +6,7 @@
 #
 #   bash scripts/twin-run.sh [--episodes N] [--config TOML] [--policy DIR] [--segmenter DIR]
 #                            [--true-masks] [--task pick] [--seed S] [--out DIR]
+#                            [--period-ms MS]
 #
 # Everything else sim_to_real takes can follow `--`. The twin needs real time: run it on an
 # otherwise idle machine (pause background training).
@@ -19,6 +20,7 @@ SEGMENTER=checkpoints/segmenter-sim
 TRUE_MASKS=
 TASK=pick
 SEED=7
+PERIOD_MS=50
 OUT=runs/twin
 EXTRA=()
 while [ $# -gt 0 ]; do
@@ -30,6 +32,7 @@ while [ $# -gt 0 ]; do
     --true-masks) TRUE_MASKS=1; shift ;;
     --task) TASK=$2; shift 2 ;;
     --seed) SEED=$2; shift 2 ;;
+    --period-ms) PERIOD_MS=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
     --) shift; EXTRA=("$@"); break ;;
     *) echo "twin-run: unknown argument $1 (see the script's header)" >&2; exit 2 ;;
@@ -37,10 +40,6 @@ while [ $# -gt 0 ]; do
 done
 if [ "$TASK" != pick ]; then
   echo "twin-run: --task $TASK: only pick runs on the twin so far" >&2
-  exit 2
-fi
-if [ -n "$TRUE_MASKS" ]; then
-  echo "twin-run: --true-masks: the twin's true masks are not wired into sim_to_real yet" >&2
   exit 2
 fi
 
@@ -72,4 +71,5 @@ target/release/examples/sim_to_real --robot twin --episodes "$EPISODES" --seed "
   --twin-url "http://127.0.0.1:$HTTP_PORT" --gripper "tcp:127.0.0.1:$MODBUS_PORT" \
   --camera-base "http://127.0.0.1:$CAMERA_PORT/camera/base/snapshot.jpg" \
   --camera-wrist "http://127.0.0.1:$CAMERA_PORT/camera/wrist/snapshot.jpg" \
-  --ignore-realtime --max-state-age-ms 100 ${EXTRA[@]+"${EXTRA[@]}"} | tee "$OUT/sim_to_real.out"
+  --ignore-realtime --max-state-age-ms 100 --period-ms "$PERIOD_MS" ${TRUE_MASKS:+--true-masks} \
+  ${EXTRA[@]+"${EXTRA[@]}"} | tee "$OUT/sim_to_real.out"

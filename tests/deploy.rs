@@ -212,12 +212,14 @@ fn mock_episode(
 }
 
 #[test]
-fn a_dropped_frame_holds_the_arm_and_fails_the_episode() {
-    let mut arm = MockArm::new(&[ArmTransaction::hold()]);
+fn dropped_frames_hold_the_arm_and_too_many_in_a_row_fail_the_episode() {
+    use docir::deploy::MAX_DROPPED_FRAMES;
+    // A hold for each dropped frame the loop waits through, and the stop's hold.
+    let mut arm = MockArm::new(&vec![ArmTransaction::hold(); MAX_DROPPED_FRAMES]);
     let mut gripper = MockGripper::new(&[]);
     let mut base = MockCamera::new(
         (SIZE as u32, SIZE as u32),
-        &[CameraTransaction::failing(ErrorKind::FrameDropped)],
+        &vec![CameraTransaction::failing(ErrorKind::FrameDropped); MAX_DROPPED_FRAMES],
     );
     let mut wrist = MockCamera::new((SIZE as u32, SIZE as u32), &[]);
     let mut rig = mock_rig(&arm, &gripper, &base, &wrist);

@@ -13,6 +13,7 @@ use super::perception::Segmented;
 use super::rig::EpisodeReport;
 use super::rig::Rig;
 use super::rig::StepRecord;
+use super::rig::MAX_DROPPED_FRAMES;
 use super::scene::Outcome;
 use super::scene::Scene;
 use core::time::Duration;
@@ -209,21 +210,30 @@ where
         interrupted: &dyn Fn() -> bool,
         report: &mut EpisodeReport,
     ) -> Result<bool, DeployError> {
-        let stop = |rig: &mut Self, why: String| {
+        let seed = report.seed;
+        // The arm holds at once; the `fault` line records when (the episode's end is logged
+        // only after motion control has stopped and the scene has judged).
+        let stop = |rig: &mut Self, why: String, n: usize| {
             let extra = rig.safe_stop();
-            Some(match extra {
+            let mut why = match extra {
                 Some(e) => format!("{why}; {e}"),
                 None => why,
-            })
+            };
+            let mut line = LogLine::new("fault", seed, n);
+            line.note = Some(why.clone());
+            if let Err(e) = rig.log(line) {
+                why = format!("{why}; {e}");
+            }
+            Some(why)
         };
-        let seed = report.seed;
         let mut next_start = Instant::now();
+        let mut dropped = 0;
         for n in 0..max_steps {
             if let Some(p) = self.period {
                 pace(&mut next_start, p);
             }
             if interrupted() {
-                report.fault = stop(self, DeployError::Interrupted.to_string());
+                report.fault = stop(self, DeployError::Interrupted.to_string(), n);
                 return Ok(true);
             }
             match self.arm.tick() {
@@ -236,7 +246,7 @@ where
                 Err(e) => {
                     let e = arm_error(e);
                     report.link_lost = e.is_link_lost();
-                    report.fault = stop(self, e.to_string());
+                    report.fault = stop(self, e.to_string(), n);
                     return Ok(true);
                 }
             }
@@ -251,12 +261,22 @@ where
                         report.records.push(rec);
                     }
                 }
+                // Nothing was commanded this period: hold, and try the next frame.
+                Err(e) if e.is_dropped_frame() && dropped + 1 < MAX_DROPPED_FRAMES => {
+                    dropped += 1;
+                    self.arm.hold().map_err(arm_error)?;
+                    let mut line = LogLine::new("dropped_frame", seed, n);
+                    line.note = Some(format!("{e}: the arm held"));
+                    self.log(line)?;
+                    continue;
+                }
                 Err(e) => {
                     report.link_lost = e.is_link_lost();
-                    report.fault = stop(self, e.to_string());
+                    report.fault = stop(self, e.to_string(), n);
                     return Ok(true);
                 }
             }
+            dropped = 0;
             match scene.outcome() {
                 Ok(Outcome::Running) => {}
                 Ok(Outcome::Success) => {
@@ -268,7 +288,7 @@ where
                     return Ok(true);
                 }
                 Err(e) => {
-                    report.fault = stop(self, e.to_string());
+                    report.fault = stop(self, e.to_string(), n);
                     return Ok(true);
                 }
             }

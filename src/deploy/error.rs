@@ -93,6 +93,18 @@ pub enum DeployError {
 }
 
 impl DeployError {
+    /// Whether a camera delivered no usable frame this time (dropped, or older than its limit
+    /// on arrival) while its link stands: the next period may bring one.
+    pub fn is_dropped_frame(&self) -> bool {
+        matches!(
+            self,
+            DeployError::Camera {
+                kind: ErrorKind::FrameDropped,
+                ..
+            }
+        )
+    }
+
     /// Whether a device's link is gone (disconnected, or no answer within its deadline): the
     /// session cannot go on to another episode.
     pub fn is_link_lost(&self) -> bool {

@@ -22,7 +22,8 @@ pub struct RunLog {
 pub struct LogLine {
     /// Milliseconds since the log was opened, when the step started.
     pub t_ms: f64,
-    /// What the line is: `step`, `home`, `recovery`, `watchdog`, `episode_start`, `episode_end`.
+    /// What the line is: `step`, `home`, `recovery`, `watchdog`, `fault` (the arm held on a fault),
+    /// `dropped_frame` (no usable frame this period: held), `episode_start`, `episode_end`.
     pub event: &'static str,
     /// The episode's seed.
     pub seed: u64,

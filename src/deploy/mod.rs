@@ -33,10 +33,13 @@ pub use controller::{Controller, StepTiming};
 pub use error::DeployError;
 pub use log::{EnvelopeCounts, LogLine, RunLog};
 pub use perception::{resolve_target, LearnedMasks, Perception, Segmented, TrueMasks};
-pub use rig::{EpisodeReport, Rig, RigCheck, SimRig, StepRecord, EDGE_HOLD_M, MAX_EDGE_HOLDS};
+pub use rig::{
+    EpisodeReport, Rig, RigCheck, SimRig, StepRecord, EDGE_HOLD_M, MAX_DROPPED_FRAMES,
+    MAX_EDGE_HOLDS,
+};
 pub use scene::{OperatorScene, Outcome, Scene, SimScene};
 #[cfg(feature = "http")]
-pub use twin::{Judgement, TwinScene};
+pub use twin::{Judgement, TwinMasks, TwinScene};
 
 /// The `q`-th quantile (0..=1) of `values` in milliseconds (nearest rank); 0 when empty.
 pub fn quantile(values: &[f64], q: f64) -> f64 {

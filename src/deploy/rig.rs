@@ -67,6 +67,10 @@ pub const EDGE_HOLD_M: f32 = 0.02;
 /// an arm that stays outside is not coming back by itself.
 pub const MAX_EDGE_HOLDS: usize = 20;
 
+/// Consecutive periods without a usable frame (dropped, or stale on arrival) the loop holds
+/// through before it ends the episode (150 ms at 20 Hz: the HTTP camera's frame-age limit).
+pub const MAX_DROPPED_FRAMES: usize = 3;
+
 /// What [`Rig::check`] found, before anything moves.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RigCheck {
@@ -337,7 +341,15 @@ where
         target: Option<&str>,
     ) -> Result<RigCheck, DeployError> {
         let (arm, gripper) = self.states()?;
-        let [base, wrist] = self.capture_sized(controller.frame_size())?;
+        let mut dropped = 0;
+        let [base, wrist] = loop {
+            match self.capture_sized(controller.frame_size()) {
+                Err(e) if e.is_dropped_frame() && dropped + 1 < MAX_DROPPED_FRAMES => {
+                    dropped += 1;
+                }
+                other => break other?,
+            }
+        };
         let segs = perception.segment([&base, &wrist])?;
         let visible = |s: &Segmented| -> Vec<usize> {
             let objects = s.id_map.objects();

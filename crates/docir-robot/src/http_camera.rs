@@ -24,6 +24,9 @@ pub const FRAME_SEQ_HEADER: &str = "X-Frame-Seq";
 /// Largest snapshot accepted, bytes.
 const MAX_BODY: u64 = 32 << 20;
 
+/// Stale frames [`HttpCamera::connect`] skips (100 ms apart) before it gives up.
+const CONNECT_STALE_RETRIES: u32 = 10;
+
 /// Deadlines and the frame-age limit of an [`HttpCamera`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HttpCameraConfig {
@@ -110,7 +113,18 @@ impl HttpCamera {
             size: (0, 0),
             seq: 0,
         };
-        let (img, _) = cam.fetch()?;
+        // A camera that has just started (or a loaded host) may serve a frame or two that
+        // are old on arrival: give it a second to deliver a fresh one, then refuse.
+        let mut stale = 0;
+        let (img, _) = loop {
+            match cam.fetch() {
+                Err(CameraError::Stale { .. }) if stale < CONNECT_STALE_RETRIES => {
+                    stale += 1;
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                other => break other?,
+            }
+        };
         cam.size = img.dimensions();
         Ok(cam)
     }
