@@ -11,7 +11,9 @@
 //! OUT/best`, which runs the disjoint *test* seeds, not the `eval` numbers printed here.
 //! `--resume` continues a killed run there (and refuses a run with progress but no
 //! readable checkpoint rather than start over); what it repaired is printed. The last line
-//! printed is a JSON summary.
+//! printed is a JSON summary (`reached`, `env_steps`, `wall_s`, `selection_success`,
+//! `test_success` among its keys). `--stop-at-success 0.9` ends the run at the first
+//! selection evaluation at 0.9 or more; `--test-episodes 100` then scores it on held-out seeds.
 
 use std::path::PathBuf;
 
@@ -63,6 +65,13 @@ struct Args {
     /// Episodes per evaluation.
     #[arg(long, default_value_t = 100)]
     eval_episodes: usize,
+    /// Stop once a selection evaluation reaches this success rate (keep that checkpoint);
+    /// evaluate often (`--eval-every`) to stop close to the moment it is reached.
+    #[arg(long)]
+    stop_at_success: Option<f64>,
+    /// Held-out test episodes run on the final policy after training (outside `wall_s`).
+    #[arg(long, default_value_t = 0)]
+    test_episodes: usize,
     /// Continue the run in --out from its latest checkpoint (refused when --out holds
     /// progress but no readable checkpoint).
     #[arg(long)]
@@ -181,6 +190,14 @@ fn main() -> Result<()> {
     let mut opts = RunOptions::new(policy, env, ppo);
     opts.eval_every = a.eval_every;
     opts.eval_episodes = a.eval_episodes;
+    if let Some(x) = a.stop_at_success {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&x),
+            "--stop-at-success {x}: a success rate in 0..=1"
+        );
+    }
+    opts.stop_at_success = a.stop_at_success;
+    opts.test_episodes = a.test_episodes;
 
     let bar = ProgressBar::new(a.steps);
     bar.set_style(ProgressStyle::with_template(
@@ -213,6 +230,12 @@ fn main() -> Result<()> {
         },
     )?;
     bar.finish();
-    println!("{}", serde_json::to_string(&summary)?);
+    // The summary, and the time-to-success figures under flat names.
+    let mut out = serde_json::to_value(&summary)?;
+    out["env_steps"] = summary.global_step.into();
+    out["wall_s"] = summary.elapsed_s.into();
+    out["selection_success"] = summary.final_eval.map(|e| e.success_rate).into();
+    out["test_success"] = summary.test_eval.map(|e| e.success_rate).into();
+    println!("{}", serde_json::to_string(&out)?);
     Ok(())
 }

@@ -6,7 +6,7 @@
 #
 #   bash scripts/twin-run.sh [--episodes N] [--config TOML] [--policy DIR] [--segmenter DIR]
 #                            [--true-masks] [--task pick] [--seed S] [--out DIR]
-#                            [--period-ms MS]
+#                            [--period-ms MS] [--scene TOML]
 #
 # Everything else sim_to_real takes can follow `--`. The twin needs real time: run it on an
 # otherwise idle machine (pause background training).
@@ -17,6 +17,7 @@ EPISODES=10
 CONFIG=twin/lab.toml
 POLICY=checkpoints/docir-pick-varying-3c2p
 SEGMENTER=checkpoints/segmenter-sim
+SCENE=
 TRUE_MASKS=
 TASK=pick
 SEED=7
@@ -33,6 +34,7 @@ while [ $# -gt 0 ]; do
     --task) TASK=$2; shift 2 ;;
     --seed) SEED=$2; shift 2 ;;
     --period-ms) PERIOD_MS=$2; shift 2 ;;
+    --scene) SCENE=$2; shift 2 ;;
     --out) OUT=$2; shift 2 ;;
     --) shift; EXTRA=("$@"); break ;;
     *) echo "twin-run: unknown argument $1 (see the script's header)" >&2; exit 2 ;;
@@ -72,4 +74,5 @@ target/release/examples/sim_to_real --robot twin --episodes "$EPISODES" --seed "
   --camera-base "http://127.0.0.1:$CAMERA_PORT/camera/base/snapshot.jpg" \
   --camera-wrist "http://127.0.0.1:$CAMERA_PORT/camera/wrist/snapshot.jpg" \
   --ignore-realtime --max-state-age-ms 100 --period-ms "$PERIOD_MS" ${TRUE_MASKS:+--true-masks} \
+  ${SCENE:+--scene "$SCENE"} \
   ${EXTRA[@]+"${EXTRA[@]}"} | tee "$OUT/sim_to_real.out"

@@ -73,6 +73,14 @@ pub struct RunOptions {
     pub checkpoint_every: u64,
     /// Redraw the learning curve every this many iterations.
     pub plot_every: u64,
+    /// Stop once a selection evaluation reaches this success rate (its checkpoint is `best`
+    /// and `latest`); `None`: train for `ppo.total_timesteps`.
+    #[serde(default)]
+    pub stop_at_success: Option<f64>,
+    /// Episodes of the held-out test evaluation run on the final policy (0: none). Not part
+    /// of the run's wall-clock time.
+    #[serde(default)]
+    pub test_episodes: usize,
 }
 
 impl RunOptions {
@@ -87,6 +95,8 @@ impl RunOptions {
             eval_envs: 25,
             checkpoint_every: 5,
             plot_every: 5,
+            stop_at_success: None,
+            test_episodes: 0,
         }
     }
 }
@@ -125,6 +135,13 @@ pub struct RunSummary {
     /// What resuming repaired or noticed.
     #[serde(default)]
     pub notes: Vec<String>,
+    /// A selection evaluation reached [`RunOptions::stop_at_success`] and the run stopped
+    /// there.
+    #[serde(default)]
+    pub reached: bool,
+    /// The held-out test evaluation of the final policy ([`RunOptions::test_episodes`]).
+    #[serde(default)]
+    pub test_eval: Option<EvalResult>,
 }
 
 /// What a checkpoint needs to continue `pool` and the rollout exactly, where the pool's
@@ -332,7 +349,8 @@ where
         plot_learning_curve(&rows, &curve, &title)
     };
     let mut it_first = true;
-    while !ppo.done() {
+    let mut reached = false;
+    while !ppo.done() && !reached {
         let mut metrics = ppo.iterate(&mut pool)?;
         let last = ppo.done();
         let it = ppo.iteration;
@@ -362,10 +380,12 @@ where
                     None,
                 )?;
             }
+            reached = opts.stop_at_success.is_some_and(|x| r.success_rate >= x);
             last_eval = Some(r);
         }
         metrics.insert("charts/elapsed_s".to_string(), elapsed(&t0));
         log.append(&metrics)?;
+        let last = last || reached;
         if last || it % opts.checkpoint_every.max(1) == 0 {
             // The rows up to this step are durable before the checkpoint that resumes
             // after them (resume cuts back rows past the checkpoint, never misses one).
@@ -394,13 +414,27 @@ where
         });
         it_first = false;
     }
+    let elapsed_s = elapsed(&t0);
+    let test_eval = if opts.test_episodes > 0 {
+        Some(evaluate_set(
+            &ppo.agent,
+            &mut eval_envs,
+            opts.test_episodes,
+            SeedSet::Test,
+            0,
+        )?)
+    } else {
+        None
+    };
     let summary = RunSummary {
         global_step: ppo.global_step,
-        elapsed_s: elapsed(&t0),
+        elapsed_s,
         final_eval: last_eval,
         best_eval,
         out: out.to_path_buf(),
         notes,
+        reached,
+        test_eval,
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)
