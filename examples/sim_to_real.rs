@@ -106,7 +106,8 @@ struct Args {
     #[arg(long)]
     log: Option<PathBuf>,
     /// Hardware: if the arm is outside the envelope, bring it back slowly (5 cm/s) after
-    /// confirmation, instead of refusing to start.
+    /// confirmation, instead of refusing to start; and between episodes, where one ended
+    /// with the arm outside.
     #[arg(long)]
     recover_into_envelope: bool,
     /// Hardware: only check the robot's flange → TCP transform (set in Desk) instead of
@@ -276,6 +277,25 @@ fn run_episodes<A: Arm, C: Clock, G: Gripper, B: Camera, W: Camera>(
     let mut reports = Vec::new();
     for e in 0..args.episodes {
         if let Some(home) = home {
+            // An episode can end with the arm pushed or carried past the box's edge; where
+            // the operator allowed it, bring it back slowly before going home.
+            if args.recover_into_envelope {
+                let p = rig
+                    .arm
+                    .state()
+                    .map_err(|e| anyhow::anyhow!("arm state: {e:?}"))?
+                    .ee_pos;
+                if rig.arm.envelope().outside_by_m(&p) > 0.0 {
+                    let n = rig
+                        .recover_into_envelope(2000, &interrupted)
+                        .context("recovering into the envelope")?;
+                    println!(
+                        "[{name}] the arm was at ({:.3}, {:.3}, {:.3}), outside the envelope: \
+                         back inside after {n} periods",
+                        p[0], p[1], p[2]
+                    );
+                }
+            }
             rig.go_home(home, 0.01, 400, &interrupted)
                 .context("returning to the start pose")?;
         }

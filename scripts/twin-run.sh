@@ -73,6 +73,6 @@ target/release/examples/sim_to_real --robot twin --episodes "$EPISODES" --seed "
   --twin-url "http://127.0.0.1:$HTTP_PORT" --gripper "tcp:127.0.0.1:$MODBUS_PORT" \
   --camera-base "http://127.0.0.1:$CAMERA_PORT/camera/base/snapshot.jpg" \
   --camera-wrist "http://127.0.0.1:$CAMERA_PORT/camera/wrist/snapshot.jpg" \
-  --ignore-realtime --max-state-age-ms 100 --period-ms "$PERIOD_MS" ${TRUE_MASKS:+--true-masks} \
+  --ignore-realtime --max-state-age-ms 100 --recover-into-envelope --period-ms "$PERIOD_MS" ${TRUE_MASKS:+--true-masks} \
   ${SCENE:+--scene "$SCENE"} \
   ${EXTRA[@]+"${EXTRA[@]}"} | tee "$OUT/sim_to_real.out"
