@@ -339,7 +339,10 @@ fn killing_the_simulator_mid_episode_ends_it_with_a_network_error() {
     let lines_path = run.log.clone();
     let (status, out, err) = run.finish(Duration::from_secs(15));
     let took = killed.elapsed();
-    assert!(status.success(), "{status:?}\n{out}\n{err}");
+    // A session that lost its arm fails, after the summary.
+    assert!(!status.success(), "{status:?}\n{out}\n{err}");
+    assert!(err.contains("lost a device's link"), "{err}");
+    assert!(out.contains("per-stage latency"), "{out}");
     assert!(took < Duration::from_secs(5), "took {took:?} to end");
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(&lines_path)
         .unwrap()
