@@ -78,6 +78,9 @@ class TrackingHTTPServer(ThreadingHTTPServer):
 class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
     server_version = "docir-twin/1"
+    # Keep-alive clients (ureq pools connections) would otherwise wait out Nagle's algorithm
+    # against their delayed ACK: the headers and the body go in two writes, ~44 ms a request.
+    disable_nagle_algorithm = True
 
     def log_message(self, fmt, *args):
         log.debug("%s %s", self.address_string(), fmt % args)
