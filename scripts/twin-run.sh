@@ -9,7 +9,7 @@
 #                            [--period-ms MS] [--scene TOML]
 #
 # Everything else sim_to_real takes can follow `--`. The twin needs real time: run it on an
-# otherwise idle machine (pause background training).
+# otherwise idle machine (a running grid is paused for it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -56,9 +56,14 @@ MODBUS_PORT=${TWIN_MODBUS_PORT:-63352}
 twin/.venv/bin/python -m twin --config "$CONFIG" --http-port "$HTTP_PORT" \
   --camera-port "$CAMERA_PORT" --modbus-port "$MODBUS_PORT" > "$OUT/twin.log" 2>&1 &
 TWIN=$!
+# The twin runs in real time: a running grid (its pool and every job it started) is paused
+# (SIGSTOP) for the run and resumed on exit.
+GRID="$(pgrep -d' ' -f "examples/grid|bin/grid" || true)"
+[ -n "$GRID" ] && kill -STOP $GRID
 stop_twin() {
   kill -TERM "$TWIN" 2>/dev/null || true
   wait "$TWIN" 2>/dev/null || true
+  if [ -n "$GRID" ]; then kill -CONT $GRID 2>/dev/null || true; fi
 }
 trap stop_twin EXIT
 for _ in $(seq 1 600); do
