@@ -61,8 +61,10 @@ def fr3_urdf() -> Path:
     return Path(franka_sim.__file__).parent / "models" / "fr3.urdf"
 
 
-def arm_only(urdf_text: str, prefix: str) -> str:
-    """The URDF without visual/collision elements and without links past `<prefix>link8`."""
+def arm_only(urdf_text: str, prefix: str, collision_dir: Path | None = None) -> str:
+    """The URDF without visual/collision elements and without links past `<prefix>link8`.
+    With `collision_dir`, the collision meshes stay, their paths made absolute under it (the
+    twin's arm, whose links the cameras must see)."""
     root = ET.fromstring(urdf_text)
     keep = {f"{prefix}link{i}" for i in range(9)}
     if prefix == "":
@@ -74,7 +76,10 @@ def arm_only(urdf_text: str, prefix: str) -> str:
                 root.remove(el)
                 continue
             for child in list(el):
-                if child.tag in ("visual", "collision"):
+                if child.tag == "collision" and collision_dir is not None:
+                    for mesh in child.iter("mesh"):
+                        mesh.set("filename", str(collision_dir / mesh.get("filename")))
+                elif child.tag in ("visual", "collision"):
                     el.remove(child)
         elif el.tag == "joint":
             parent = el.find("parent").get("link")
@@ -84,11 +89,10 @@ def arm_only(urdf_text: str, prefix: str) -> str:
         elif el.tag in ("transmission", "gazebo", "mujoco"):
             root.remove(el)
     mj = ET.Element("mujoco")
-    ET.SubElement(
-        mj,
-        "compiler",
-        {"fusestatic": "false", "discardvisual": "false", "balanceinertia": "true"},
-    )
+    compiler = {"fusestatic": "false", "discardvisual": "false", "balanceinertia": "true"}
+    if collision_dir is not None:
+        compiler["strippath"] = "false"
+    ET.SubElement(mj, "compiler", compiler)
     root.insert(0, mj)
     return ET.tostring(root, encoding="unicode")
 

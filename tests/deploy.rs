@@ -46,6 +46,28 @@ fn sim_rig(robot: &SimRobot) -> SimRig {
     SimRig::simulated(robot, LimitStrategy::Clamp).unwrap()
 }
 
+/// A rig on `robot`'s gripper, cameras and clock with another arm behind `envelope`.
+fn sim_rig_with<A: Arm>(
+    arm: A,
+    envelope: SafetyEnvelope,
+    robot: &SimRobot,
+) -> Rig<
+    A,
+    docir::robot::sim::SimClock,
+    docir::robot::sim::SimGripper,
+    docir::robot::sim::SimCamera,
+    docir::robot::sim::SimCamera,
+> {
+    Rig::new(
+        SafeArm::new(arm, envelope, robot.clock()),
+        robot.gripper(),
+        robot.base_camera(),
+        robot.wrist_camera(),
+        robot.max_step_m(),
+        None,
+    )
+}
+
 fn sim_robot(latency: usize) -> SimRobot {
     let cfg = SimRobotConfig {
         latency_steps: latency,
@@ -468,14 +490,7 @@ fn motion_runs_only_between_the_operator_s_layout_and_verdict_and_every_step_is_
         events: events.clone(),
         in_session: false,
     };
-    let mut rig = Rig::new(
-        SafeArm::new(arm, envelope, robot.clock()),
-        robot.gripper(),
-        robot.base_camera(),
-        robot.wrist_camera(),
-        robot.max_step_m(),
-        None,
-    );
+    let mut rig = sim_rig_with(arm, envelope, &robot);
     let dir = std::env::temp_dir().join(format!("docir-runlog-{}", std::process::id()));
     let path = dir.join("run.jsonl");
     rig.log = Some(RunLog::create(&path).unwrap());
@@ -760,14 +775,7 @@ fn edge_episode(out_m: f32, steps: usize) -> (EpisodeReport, Vec<String>) {
         inner: robot.arm(),
         x,
     };
-    let mut rig = Rig::new(
-        SafeArm::new(arm, envelope, robot.clock()),
-        robot.gripper(),
-        robot.base_camera(),
-        robot.wrist_camera(),
-        robot.max_step_m(),
-        None,
-    );
+    let mut rig = sim_rig_with(arm, envelope, &robot);
     let dir = std::env::temp_dir().join(format!("docir-edge-{}-{out_m}", std::process::id()));
     let path = dir.join("run.jsonl");
     rig.log = Some(RunLog::create(&path).unwrap());

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
-use common::{example, repo, Sim};
+use common::{example, exclusive, repo, Sim};
 use docir::robot::robotiq_peer::{RegisterModel, RobotiqPeer};
 use docir::robot::sim::{SimRobot, SimRobotConfig};
 use docir::robot::LimitStrategy;
@@ -54,13 +54,6 @@ fn cameras(dir: &Path) -> (PathBuf, PathBuf) {
         out.push(d);
     }
     (out[0].clone(), out[1].clone())
-}
-
-/// One run at a time: each is a simulator and a deployment loop on two cores.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn exclusive() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 struct Run {

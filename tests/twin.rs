@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{example, fresh_host, repo};
+use common::{example, exclusive, fresh_host, repo};
 use core::time::Duration;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
@@ -19,13 +19,6 @@ use std::time::Instant;
 const MAX_FRAME_AGE_MS: f64 = 150.0;
 /// The control period of the runs, ms.
 const PERIOD_MS: f64 = 50.0;
-
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// The twin runs in real time: one at a time, so that each has the machine's cores.
-fn exclusive() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
-}
 
 /// The twin on a loopback address of its own; stopped on drop.
 struct Twin {

@@ -40,35 +40,8 @@ def _peers_script():
 
 def arm_urdf_text() -> str:
     """The URDF cut to panda_link0..panda_link8, collision meshes kept (absolute paths)."""
-    root = ET.fromstring(PANDA_URDF.read_text(encoding="utf-8"))
-    keep = {f"{PREFIX}link{i}" for i in range(9)}
-    for el in list(root):
-        if el.tag == "link":
-            if el.get("name") not in keep:
-                root.remove(el)
-                continue
-            for child in list(el):
-                if child.tag == "visual":
-                    el.remove(child)
-                elif child.tag == "collision":
-                    for mesh in child.iter("mesh"):
-                        mesh.set("filename", str(PANDA_DIR / mesh.get("filename")))
-        elif el.tag == "joint":
-            parent = el.find("parent").get("link")
-            child = el.find("child").get("link")
-            if parent not in keep or child not in keep:
-                root.remove(el)
-        elif el.tag in ("transmission", "gazebo", "mujoco"):
-            root.remove(el)
-    mj = ET.Element("mujoco")
-    ET.SubElement(
-        mj,
-        "compiler",
-        {"fusestatic": "false", "discardvisual": "false", "balanceinertia": "true",
-         "strippath": "false"},
-    )
-    root.insert(0, mj)
-    return ET.tostring(root, encoding="unicode")
+    return _peers_script().arm_only(PANDA_URDF.read_text(encoding="utf-8"), PREFIX,
+                                    collision_dir=PANDA_DIR)
 
 
 def arm_spec() -> "mujoco.MjSpec":

@@ -31,6 +31,13 @@ pub fn example(name: &str) -> PathBuf {
     bin
 }
 
+/// One real-time run at a time within a test binary (a simulator and a deployment loop each
+/// want the machine's cores); a test that panicked does not poison it for the others.
+pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+    ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// The repository root.
 pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
